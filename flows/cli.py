@@ -1,0 +1,179 @@
+"""The ``pickscan`` command line."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+import flows  # noqa: F401  (sets Prefect's environment defaults before Prefect is imported)
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="PickScan: discover, track and reconstruct the objects handled in an RGB-D capture.")
+console = Console()
+err_console = Console(stderr=True)
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEMO_CAPTURE = REPO_ROOT.parent / "shared" / "data" / "real" / "kinect5"
+#: Intrinsics of the kinect5 frames, as published with them (shared/data/README.md).
+DEMO_INTRINSICS = (518.0, 519.0, 325.5, 253.5)
+
+
+class _HideBadInputTracebacks(logging.Filter):
+    """Drop Prefect's log records that carry a bad-input exception: the CLI prints those as one line."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        from storage.errors import ScanInputError
+
+        exc = record.exc_info[1] if record.exc_info else None
+        if isinstance(exc, ScanInputError):
+            return False
+        return "ScanInputError" not in record.getMessage() and "StoreError" not in record.getMessage()
+
+
+@app.callback()
+def main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Show Prefect's run logs on the console.")] = False) -> None:
+    """PickScan: discover, track and reconstruct the objects handled in an RGB-D capture."""
+    # Prefect's console handler shows every run log; by default the CLI shows only errors there (the
+    # dashboard keeps the full logs). Set before Prefect is imported, which commands do lazily.
+    if not verbose:
+        os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "ERROR")
+
+
+def _fail(message: str) -> None:
+    err_console.print(f"[red]error:[/red] {message}", highlight=False, soft_wrap=True)
+    raise typer.Exit(2)
+
+
+def _run_guarded(fn, *args, **kwargs):
+    """Run a flow; bad input and bad configuration become one line on stderr and exit status 2."""
+    from pickscan_tasks.config import ConfigError
+    from storage.errors import ScanInputError
+
+    hide = _HideBadInputTracebacks()
+    for name in ("prefect", "prefect.flow_runs", "prefect.task_runs"):
+        logging.getLogger(name).addFilter(hide)
+    for handler in logging.getLogger("prefect").handlers + logging.getLogger().handlers:
+        handler.addFilter(hide)
+    try:
+        return fn(*args, **kwargs)
+    except (ScanInputError, ConfigError) as exc:
+        _fail(str(exc))
+
+
+def _load(config: Optional[Path], overrides: list[str]):
+    from pickscan_tasks.config import ConfigError, load_config
+
+    try:
+        return load_config(config, overrides)
+    except ConfigError as exc:
+        _fail(str(exc))
+
+
+def _parse_intrinsics(text: Optional[str]) -> Optional[list[float]]:
+    if text is None:
+        return None
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 4:
+        _fail(f"--intrinsics {text!r}: expected four numbers fx,fy,cx,cy")
+    return values
+
+
+ConfigOpt = Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML file of parameters (see `pickscan config`).")]
+SetOpt = Annotated[list[str], typer.Option("--set", help="Override one parameter: section.key=value (repeatable).")]
+
+
+@app.command()
+def ingest(
+    scan: Annotated[Path, typer.Argument(help="A .r3d file, a BundleSDF folder or a posed folder (color/, depth/, pose.txt).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Store to create, e.g. scan.zarr (created at exactly this path).")],
+    config: ConfigOpt = None,
+    set_: SetOpt = [],
+    intrinsics: Annotated[Optional[str], typer.Option(help="fx,fy,cx,cy for posed folders without intrinsics.yaml.")] = None,
+    fps: Annotated[Optional[float], typer.Option(help="Frame rate for folder layouts.")] = None,
+    overwrite: Annotated[bool, typer.Option(help="Replace a store at OUT made from another capture.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+) -> None:
+    """Read a capture into a zarr scan store (the first step of every run)."""
+    cfg = _load(config, set_)
+    extra = {k: v for k, v in {"intrinsics": _parse_intrinsics(intrinsics), "fps": fps}.items() if v is not None}
+    if extra:
+        cfg = cfg.model_copy(update={"ingest": cfg.ingest.model_validate({**cfg.ingest.model_dump(), **extra})})
+    from flows.ingest import ingest_flow
+
+    ref = _run_guarded(ingest_flow, scan, out, cfg.ingest, overwrite)
+    _print_summary(ref.store, as_json)
+
+
+@app.command()
+def info(
+    store: Annotated[Path, typer.Argument(help="A scan store made by `pickscan ingest`.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+) -> None:
+    """Describe a scan store: frames, resolution, fps, duration, intrinsics, trajectory, depth validity."""
+    _print_summary(store, as_json)
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the demo's outputs.")] = Path("demo-output"),
+    data: Annotated[Path, typer.Option(help="The demo capture.")] = DEMO_CAPTURE,
+) -> None:
+    """Run the main job on the embedded default capture (the real kinect5 frames) and describe the result."""
+    from flows.ingest import ingest_flow
+    from pickscan_tasks.config import IngestParams
+
+    params = IngestParams(intrinsics=DEMO_INTRINSICS)
+    ref = _run_guarded(ingest_flow, data, out / "scan.zarr", params, True)
+    _print_summary(ref.store, False)
+
+
+@app.command("config")
+def show_config(config: ConfigOpt = None, set_: SetOpt = []) -> None:
+    """Print the resolved parameters as YAML (defaults, then --config, then --set)."""
+    import yaml
+
+    cfg = _load(config, set_)
+    console.print(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False), end="", highlight=False)
+
+
+def _print_summary(store_path, as_json: bool) -> None:
+    from storage.errors import ScanInputError
+    from storage.store import ScanStore
+
+    try:
+        summary = ScanStore.open(Path(store_path), mode="r").summary()
+    except ScanInputError as exc:
+        _fail(str(exc))
+    if as_json:
+        sys.stdout.write(json.dumps(summary, indent=2) + "\n")
+        return
+    table = Table(title=f"scan store {summary['store']}", show_header=False)
+    K = summary["K"]
+    rows = [
+        ("source", f"{summary['source']} ({summary['layout']})"),
+        ("frames", str(summary["frames"])),
+        ("resolution", f"{summary['width']}x{summary['height']} (RGB source {summary['source_resolution'][0]}x{summary['source_resolution'][1]})"),
+        ("fps / duration", f"{summary['fps']:g} fps, {summary['duration_s']:.2f} s"),
+        ("K", f"fx {K[0][0]:.3f}  fy {K[1][1]:.3f}  cx {K[0][2]:.3f}  cy {K[1][2]:.3f}"),
+        ("poses", f"trajectory {summary['trajectory_length_m']:.3f} m" if summary["has_poses"] else "none (flagged: poses must be estimated)"),
+        ("depth valid", f"{100 * summary['depth_valid_fraction']:.1f} % of pixels (worst frame {summary['depth_valid_fraction_min_frame']})"),
+        ("confidence / IMU", f"{'yes' if summary['has_confidence'] else 'no'} / {summary['imu_samples']} samples"),
+        ("steps", ", ".join(f"{k}{'' if v else ' (incomplete)'}" for k, v in summary["steps"].items())),
+    ]
+    for k, v in rows:
+        table.add_row(k, v)
+    console.print(table)
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,1 @@
+"""One module per pipeline stage: pure algorithm functions plus thin Prefect task wrappers."""

@@ -1,0 +1,32 @@
+"""Errors raised for bad input data.
+
+Every problem with a capture or a store is reported as a :class:`ScanInputError`, whose string form is the
+one line the command line prints: the file, the frame and what is wrong.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class ScanInputError(ValueError):
+    """A capture or store that cannot be used as it is.
+
+    Args:
+        file: the file (or archive member, as ``archive.r3d:rgbd/3.jpg``) that is wrong.
+        problem: what is wrong, in words a user can act on.
+        frame: the frame index concerned, or ``None`` when the problem is not about one frame.
+    """
+
+    def __init__(self, file: str | Path, problem: str, frame: int | None = None) -> None:
+        self.file = str(file)
+        self.problem = problem
+        self.frame = frame
+        super().__init__(str(self))
+
+    def __str__(self) -> str:
+        where = self.file if self.frame is None else f"{self.file}: frame {self.frame}"
+        return f"{where}: {self.problem}"
+
+    def __reduce__(self):  # keep the fields when the error crosses a process or Prefect boundary
+        return (type(self), (self.file, self.problem, self.frame))
