@@ -1,0 +1,45 @@
+"""Shared fixtures: an isolated Prefect home, one Prefect test server per session, and small captures."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+# Isolate Prefect (database, cached results) from the user's ~/.prefect before anything imports it.
+_PREFECT_HOME = tempfile.mkdtemp(prefix="pickscan-test-prefect-")
+os.environ["PREFECT_HOME"] = _PREFECT_HOME
+os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
+os.environ["PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL"] = "WARNING"
+os.environ.pop("PREFECT_API_URL", None)
+
+import pytest  # noqa: E402
+
+from tests.captures import write_test_r3d  # noqa: E402
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+SHARED = REPO_ROOT.parent / "shared"
+KINECT5 = SHARED / "data" / "real" / "kinect5"
+KINECT5_INTRINSICS = (518.0, 519.0, 325.5, 253.5)
+
+
+@pytest.fixture(scope="session")
+def prefect_server():
+    """One temporary Prefect server for the whole session; its API URL is exported so CLI subprocesses use it
+    instead of each starting a server of their own."""
+    from prefect.settings import PREFECT_API_URL
+    from prefect.testing.utilities import prefect_test_harness
+
+    with prefect_test_harness(server_startup_timeout=60):
+        url = PREFECT_API_URL.value()
+        os.environ["PREFECT_API_URL"] = url
+        try:
+            yield url
+        finally:
+            os.environ.pop("PREFECT_API_URL", None)
+
+
+@pytest.fixture
+def small_r3d(tmp_path) -> Path:
+    """A 6-frame capture: 96x128 JPEG RGB, 24x32 depth, with confidence."""
+    return write_test_r3d(tmp_path / "small.r3d", num_frames=6)
