@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import zipfile
-
 import liblzfse
 import numpy as np
 import pytest
@@ -12,7 +9,7 @@ import pytest
 from storage.errors import ScanInputError
 from storage.geometry import invert_rigid, project_points
 from storage.record3d import Record3DCapture, Record3DWriter
-from tests.captures import DEPTH_SIZE, K_RGB, RGB_SIZE, capture_frames, capture_poses, rewrite_r3d, write_test_r3d
+from tests.captures import BAD_KINDS, DEPTH_SIZE, K_RGB, RGB_SIZE, capture_frames, capture_poses, make_bad_r3d, rewrite_r3d, write_test_r3d
 
 
 def read_all(path, chunk=4):
@@ -117,57 +114,9 @@ def test_writer_rejects_frames_of_the_wrong_size(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------- bad input
-def _bad(tmp_path, kind: str):
-    """Build one bad capture; returns (path, the frame the error must name or None, a phrase of the message)."""
-    src = write_test_r3d(tmp_path / "good.r3d", num_frames=6)
-    dst = tmp_path / f"{kind}.r3d"
-    if kind == "not-zip":
-        dst.write_bytes(b"this is not a zip archive\n" * 10)
-        return dst, None, "not a readable zip"
-    if kind == "truncated":
-        data = src.read_bytes()
-        dst.write_bytes(data[: len(data) // 2])
-        return dst, None, "not a readable zip"
-    if kind == "missing-key":
-        return rewrite_r3d(src, dst, drop_keys=("K",)), None, "missing key 'K'"
-    if kind == "no-metadata":
-        return rewrite_r3d(src, dst, replace={"metadata": None}), None, "no 'metadata'"
-    if kind == "count-mismatch":
-        return rewrite_r3d(src, dst, replace={"rgbd/4.depth": None, "rgbd/5.depth": None}), 4, "frame counts disagree"
-    if kind == "pose-count":
-        meta = json.loads(zipfile.ZipFile(src).read("metadata"))
-        return rewrite_r3d(src, dst, metadata={"poses": meta["poses"][:5]}), 5, "frame counts disagree"
-    if kind == "depth-size":
-        wrong = liblzfse.compress(np.zeros((10, 10), "<f4").tobytes())
-        return rewrite_r3d(src, dst, replace={"rgbd/3.depth": wrong}), 3, "expected 3072"
-    if kind in ("nan-pose", "inf-pose", "nonrigid-pose"):
-        meta = json.loads(zipfile.ZipFile(src).read("metadata"))
-        poses = meta["poses"]
-        if kind == "nan-pose":
-            poses[2][4] = float("nan")
-        elif kind == "inf-pose":
-            poses[2][6] = float("inf")
-        else:
-            poses[2][:4] = [0.0, 0.0, 0.0, 2.0]
-        phrase = "not rigid" if kind == "nonrigid-pose" else "NaN or infinite"
-        return rewrite_r3d(src, dst, metadata={"poses": poses}), 2, phrase
-    if kind == "zip-slip":
-        return rewrite_r3d(src, dst, add={"../../evil.txt": b"x"}), None, "escape the extraction folder"
-    if kind == "absolute-entry":
-        return rewrite_r3d(src, dst, add={"/etc/evil": b"x"}), None, "escape the extraction folder"
-    if kind == "bad-jpeg":
-        return rewrite_r3d(src, dst, replace={"rgbd/4.jpg": b"\xff\xd8\xff garbage"}), 4, "unreadable JPEG"
-    if kind == "bad-lzfse":
-        return rewrite_r3d(src, dst, replace={"rgbd/1.depth": b"nonsense"}), 1, "LZFSE"
-    raise AssertionError(kind)
-
-
-BAD_KINDS = ["not-zip", "truncated", "missing-key", "no-metadata", "count-mismatch", "pose-count", "depth-size", "nan-pose", "inf-pose", "nonrigid-pose", "zip-slip", "absolute-entry", "bad-jpeg", "bad-lzfse"]
-
-
 @pytest.mark.parametrize("kind", BAD_KINDS)
 def test_bad_archive_raises_one_precise_error(tmp_path, kind):
-    path, frame, phrase = _bad(tmp_path, kind)
+    path, frame, phrase = make_bad_r3d(tmp_path, kind)
     with pytest.raises(ScanInputError) as err:
         with Record3DCapture(path) as cap:
             for _ in cap.iter_chunks(2):
