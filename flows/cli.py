@@ -104,10 +104,8 @@ def ingest(
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Read a capture into a zarr scan store (the first step of every run)."""
-    cfg = _load(config, set_)
-    extra = {k: v for k, v in {"intrinsics": _parse_intrinsics(intrinsics), "fps": fps}.items() if v is not None}
-    if extra:
-        cfg = cfg.model_copy(update={"ingest": cfg.ingest.model_validate({**cfg.ingest.model_dump(), **extra})})
+    shortcuts = {"intrinsics": _parse_intrinsics(intrinsics), "fps": fps}
+    cfg = _load(config, [*set_, *(f"ingest.{k}={v}" for k, v in shortcuts.items() if v is not None)])
     from flows.ingest import ingest_flow
 
     ref = _run_guarded(ingest_flow, scan, out, cfg.ingest, overwrite)

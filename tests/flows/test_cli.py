@@ -81,3 +81,10 @@ def test_demo_ingests_the_real_kinect5_frames(prefect_server, tmp_path):
     assert info["frames"] == 5 and (info["width"], info["height"]) == (640, 480)
     assert info["source"] == str(KINECT5.resolve()) and info["trajectory_length_m"] == pytest.approx(2.099, abs=1e-3)
     assert 0.6 < info["depth_valid_fraction"] < 0.8  # measured 0.704: real Kinect holes
+
+
+def test_intrinsics_shortcut_is_validated(tmp_path):
+    done = run_cli("ingest", KINECT5, "--out", tmp_path / "s.zarr", "--intrinsics", "1,2,3")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "expected four numbers" in done.stderr
+    done = run_cli("ingest", KINECT5, "--out", tmp_path / "s.zarr", "--fps", "-3")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "ingest.fps" in done.stderr

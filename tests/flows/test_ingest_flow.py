@@ -56,3 +56,14 @@ def test_changed_capture_bytes_are_ingested_again(prefect_server, tmp_path, coun
     write_test_r3d(scan, num_frames=6, seed=1)  # same path, new content
     ingest_flow(scan, out, IngestParams(), overwrite=True)
     assert len(counted_ingest) == 2 and ScanStore.open(out).num_frames == 6
+
+
+def test_bad_input_fails_once_without_retry(prefect_server, tmp_path, counted_ingest):
+    from flows.ingest import ingest_flow
+    from tests.captures import make_bad_r3d
+
+    path, frame, phrase = make_bad_r3d(tmp_path, "bad-jpeg")
+    with pytest.raises(ScanInputError, match=phrase):
+        ingest_flow(path, tmp_path / "s.zarr", IngestParams())
+    assert len(counted_ingest) == 1  # retries are for I/O failures, not for a bad capture
+    assert not (tmp_path / "s.zarr").exists()
