@@ -173,5 +173,10 @@ def _print_summary(store_path, as_json: bool) -> None:
     console.print(table)
 
 
+from flows.synth import synth  # noqa: E402  (registered here so that every command lives in one app)
+
+app.command(help="Generate a synthetic capture with ground truth (PickScan-Synth).")(synth)
+
+
 if __name__ == "__main__":
     app()

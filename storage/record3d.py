@@ -376,13 +376,17 @@ class Record3DWriter:
             raise ValueError(f"frame {i}: rgb {rgb.shape} / depth {depth.shape} do not match {(h, w, 3)} / {(dh, dw)}")
         ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
         assert ok
-        self._zip.writestr(f"rgbd/{i}.jpg", jpg.tobytes())
-        self._zip.writestr(f"rgbd/{i}.depth", liblzfse.compress(np.ascontiguousarray(depth, dtype="<f4").tobytes()))
+        self._write(f"rgbd/{i}.jpg", jpg.tobytes())
+        self._write(f"rgbd/{i}.depth", liblzfse.compress(np.ascontiguousarray(depth, dtype="<f4").tobytes()))
         if confidence is not None:
-            self._zip.writestr(f"rgbd/{i}.conf", liblzfse.compress(np.ascontiguousarray(confidence, dtype=np.uint8).tobytes()))
+            self._write(f"rgbd/{i}.conf", liblzfse.compress(np.ascontiguousarray(confidence, dtype=np.uint8).tobytes()))
         quat, trans = quaternions_from_poses(np.asarray(pose_cv) @ OPENGL_TO_OPENCV_CAMERA)
         self._poses.append([*quat[0].tolist(), *trans[0].tolist()])
         self._stamps.append(float(timestamp))
+
+    def _write(self, name: str, data: bytes) -> None:
+        # A fixed timestamp makes the archive a pure function of its frames (same input, same bytes).
+        self._zip.writestr(zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0)), data)
 
     def close(self) -> None:
         if self._zip.fp is None:
@@ -401,7 +405,7 @@ class Record3DWriter:
             "frameTimestamps": self._stamps,
             "cameraType": 1,
         }
-        self._zip.writestr("metadata", json.dumps(meta))
+        self._write("metadata", json.dumps(meta).encode())
         self._zip.close()
 
     def __enter__(self) -> Record3DWriter:
