@@ -1,0 +1,258 @@
+"""Step 7 (reference step 5 and the signals of step 6): the candidate object mask of a frame and the two
+fingertip distance signals.
+
+Pure functions on numpy arrays; the Prefect task wrapper that reads frames from the store lives elsewhere.
+
+Conventions:
+    * images are (h, w) with rows = image rows v (down) and columns = u (right);
+    * ``points`` are (h, w, 3) float32 world coordinates in metres, NaN where the pixel has no depth
+      (a pixel has a point when all three coordinates are finite);
+    * distances are unsquared Euclidean nearest-neighbour distances in metres.
+
+Deliberate differences from the research code (method reference §4):
+    * a blob without any 3D point never wins the closest-blob choice (Open3D returned distance 0 for an empty
+      target, so such blobs won automatically);
+    * an empty candidate gives ``d_object = NaN``, not 0 (which faked interactions);
+    * a fingertip band thinner than one row still keeps the arm's top row (the research code's fingertip mask
+      was empty for an arm at most 10 rows tall, which sent the frame to the "no fingertips" fallback);
+    * the arm mask is dilated before removal, because its edge pixels mix arm and object depth.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from pickscan_tasks.config import CandidateParams
+
+__all__ = ["candidate_mask", "choose_blob", "fingertip_mask", "fingertip_signals", "split_blobs"]
+
+#: Tolerance on the band's row cutoff, so that ``0.1 * 30 = 3.0000000000000004`` does not add a row and
+#: ``2.9999999999999996`` does not lose one.
+_CUTOFF_EPS = 1e-9
+
+_STRUCTURES = {
+    4: ndimage.generate_binary_structure(2, 1),  # the cross: edge neighbours only (reference)
+    8: np.ones((3, 3), dtype=bool),
+}
+
+
+def fingertip_mask(arm: np.ndarray, band: float) -> np.ndarray:
+    """The fingertips: the arm pixels in the top ``band`` fraction of the arm mask's vertical extent.
+
+    With ``rmin``/``rmax`` the first/last image row holding an arm pixel, the kept rows are
+    ``[rmin, floor(rmin + band * (rmax - rmin)))`` as in the reference, but never fewer than the single row
+    ``rmin`` (so a short arm, or a one-row arm, still has fingertips). The heuristic assumes the arm enters
+    from the bottom edge of the image, so its top rows are the fingertips.
+
+    Args:
+        arm: (h, w) bool arm mask.
+        band: fraction of the vertical extent, in (0, 1].
+
+    Returns:
+        (h, w) bool, a subset of ``arm``; all False when ``arm`` is empty.
+    """
+    arm = np.asarray(arm, dtype=bool)
+    if arm.ndim != 2:
+        raise ValueError(f"arm must be (h, w), got shape {arm.shape}")
+    rows = np.flatnonzero(arm.any(axis=1))
+    out = np.zeros_like(arm)
+    if rows.size == 0:
+        return out
+    rmin, rmax = int(rows[0]), int(rows[-1])
+    n_rows = max(1, int(np.floor(band * (rmax - rmin) + _CUTOFF_EPS)))
+    out[rmin : rmin + n_rows] = arm[rmin : rmin + n_rows]
+    return out
+
+
+def split_blobs(mask: np.ndarray, min_area_px: int, connectivity: int) -> tuple[np.ndarray, int]:
+    """Connected components of ``mask`` with at least ``min_area_px`` pixels, renumbered 1..K.
+
+    Args:
+        mask: (h, w) bool.
+        min_area_px: components with fewer pixels are dropped (0 or 1 keeps all).
+        connectivity: 4 (edge neighbours, the reference) or 8 (edges and corners).
+
+    Returns:
+        ``(labels, K)``: (h, w) int32 with 0 = background and 1..K in raster scan order of each kept
+        component's first pixel, and the number K of kept components.
+    """
+    try:
+        structure = _STRUCTURES[connectivity]
+    except KeyError:
+        raise ValueError(f"connectivity must be 4 or 8, got {connectivity!r}") from None
+    mask = np.asarray(mask, dtype=bool)
+    if mask.ndim != 2:
+        raise ValueError(f"mask must be (h, w), got shape {mask.shape}")
+    # ndimage.label numbers components in raster order of their first pixel, so a renumbering through a
+    # monotone lookup table keeps the scan order.
+    labels, n = ndimage.label(mask, structure=structure, output=np.int32)
+    if n == 0:
+        return labels, 0
+    areas = np.bincount(labels[mask], minlength=n + 1)  # over the mask's pixels only: 5x faster than all
+    keep = areas >= min_area_px
+    keep[0] = False
+    count = int(keep.sum())
+    if count == n:
+        return labels, count
+    lut = np.zeros(n + 1, dtype=np.int32)
+    lut[keep] = np.arange(1, count + 1, dtype=np.int32)
+    return lut[labels], count
+
+
+def _gather(points: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """(m, 3) the points of the flat pixel indices ``pixels``.
+
+    ``np.take`` on the flattened (h*w, 3) array is an order of magnitude faster than boolean indexing of the
+    (h, w, 3) array with an (h, w) mask.
+    """
+    return np.take(points.reshape(-1, 3), pixels, axis=0)
+
+
+def _exists(pts: np.ndarray) -> np.ndarray:
+    """(m,) bool: the rows of an (m, 3) array whose coordinates are all finite (column-wise: ``.all(axis=1)``
+    over a length-3 axis is slow)."""
+    return np.isfinite(pts[:, 0]) & np.isfinite(pts[:, 1]) & np.isfinite(pts[:, 2])
+
+
+def _finite_points(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(m, 3) the points of ``mask``'s pixels that exist (all coordinates finite), in raster order."""
+    selected = _gather(points, np.flatnonzero(mask.reshape(-1)))
+    return np.compress(_exists(selected), selected, axis=0)  # compress: boolean indexing of (m, 3) is slow
+
+
+def _tree(points: np.ndarray) -> cKDTree:
+    # Unbalanced, non-compact trees build several times faster; for a query set of a few hundred points the
+    # build dominates, and the queries stay exact.
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
+def choose_blob(labels: np.ndarray, count: int, points: np.ndarray, fingertips: np.ndarray) -> int:
+    """The blob nearest the fingertips: argmin over blobs of the mean fingertip-to-blob distance.
+
+    For blob b, ``d(b)`` = mean over the fingertip points (fingertip pixels with a 3D point) of the distance
+    to the nearest 3D point of blob b. A blob without any 3D point never wins. Without fingertip points the
+    blob with the most 3D points wins (the reference used pixel count; points are what later steps use).
+    Ties go to the lowest label.
+
+    Args:
+        labels: (h, w) integer labels, 0 = background, blobs 1..count (as from :func:`split_blobs`).
+        count: number of blobs K.
+        points: (h, w, 3) float world points in metres, NaN where there is no depth.
+        fingertips: (h, w) bool fingertip mask.
+
+    Returns:
+        The chosen label in 1..count, or 0 when no blob has a 3D point.
+    """
+    if count <= 0:
+        return 0
+    flat_labels = labels.reshape(-1)
+    pixel = np.flatnonzero(flat_labels != 0)  # flatnonzero of a bool array is much faster than of int32
+    pts = _gather(points, pixel)
+    valid = _exists(pts)
+    pts, lab = np.compress(valid, pts, axis=0), np.compress(valid, np.take(flat_labels, pixel))
+    n_points = np.bincount(lab, minlength=count + 1)[: count + 1]
+    if not n_points[1:].any():
+        return 0
+    tips = _finite_points(points, np.asarray(fingertips, dtype=bool))
+    if tips.shape[0] == 0:
+        return int(np.argmax(n_points[1:])) + 1  # argmax returns the first (lowest) label on ties
+    # Group the blob points by label once (stable sort keeps raster order inside a blob), then one tree per
+    # blob: a loop over the few blobs, never over pixels.
+    order = np.argsort(lab, kind="stable")
+    pts = np.take(pts, order, axis=0)
+    bounds = np.concatenate(([0], np.cumsum(n_points[1:])))
+    present = np.flatnonzero(n_points[1:])
+    # Exact pruning: the mean distance to a blob's axis-aligned bounding box is a lower bound of d(b). Blobs
+    # are visited by increasing bound, and one whose bound already exceeds the best d(b) is skipped, so the
+    # usual frame (the held object touches the hand, the others are far) builds a single tree.
+    coords = np.ascontiguousarray(pts.T)  # reduceat along a contiguous axis is ~10x faster
+    lo = np.minimum.reduceat(coords, bounds[present], axis=1).T.astype(np.float64)
+    hi = np.maximum.reduceat(coords, bounds[present], axis=1).T.astype(np.float64)
+    t = tips.astype(np.float64)
+    sq = np.zeros((present.size, t.shape[0]))
+    for a in range(3):  # per axis, so that the temporaries are (blobs, tips), not (blobs, tips, 3)
+        gap = np.maximum(np.maximum(lo[:, None, a] - t[None, :, a], t[None, :, a] - hi[:, None, a]), 0.0)
+        sq += gap * gap
+    lower = np.sqrt(sq).mean(axis=1)
+    mean_d = np.full(count, np.inf)
+    best = np.inf
+    for i in np.argsort(lower, kind="stable"):
+        # Skip only what is certainly worse: a bound equal to the best may still tie (ties go to the lowest
+        # label), and the slack covers the rounding of bound and tree distances.
+        if lower[i] > best * (1 + 1e-9) + 1e-12:
+            break
+        b = present[i]
+        blob = pts[bounds[b] : bounds[b + 1]]
+        mean_d[b] = _tree(blob).query(tips, k=1)[0].mean()
+        best = min(best, mean_d[b])
+    return int(np.argmin(mean_d)) + 1
+
+
+def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, params: CandidateParams) -> np.ndarray:
+    """The candidate object mask of one frame: moving minus the (dilated) arm, the blob nearest the fingertips.
+
+    Args:
+        moving: (h, w) bool moving mask; pixels without depth are expected to be False already.
+        arm: (h, w) bool arm mask.
+        points: (h, w, 3) float world points in metres, NaN where there is no depth.
+        params: blob area (fraction of h*w), connectivity, fingertip band, arm dilation (pixels, square kernel).
+
+    Returns:
+        (h, w) bool: the chosen blob, all False when no blob qualifies.
+    """
+    moving = np.asarray(moving, dtype=bool)
+    arm = np.asarray(arm, dtype=bool)
+    h, w = moving.shape
+    if arm.shape != (h, w) or points.shape != (h, w, 3):
+        raise ValueError(f"moving {moving.shape}, arm {arm.shape} and points {points.shape} do not match")
+    removed = arm
+    r = int(params.arm_dilation_px)
+    if r > 0 and arm.any():
+        kernel = np.ones((2 * r + 1, 2 * r + 1), dtype=np.uint8)
+        removed = cv2.dilate(arm.view(np.uint8), kernel).view(bool)
+    objects = moving & ~removed
+    min_area = int(round(params.min_blob_fraction * h * w))
+    labels, count = split_blobs(objects, min_area, params.connectivity)
+    if count == 0:
+        return np.zeros((h, w), dtype=bool)
+    chosen = choose_blob(labels, count, points, fingertip_mask(arm, params.fingertip_band))
+    if chosen == 0:
+        return np.zeros((h, w), dtype=bool)
+    return labels == chosen
+
+
+def fingertip_signals(
+    distance: np.ndarray, fingertips: np.ndarray, candidate: np.ndarray, points: np.ndarray
+) -> tuple[float, float]:
+    """The two interaction signals of one frame, ``(d_static, d_object)`` in metres.
+
+    * ``d_static``: median of ``distance`` (each pixel's distance to the initial static cloud) over the
+      fingertip pixels where it is finite;
+    * ``d_object``: median over the fingertip points of the distance to the nearest 3D point of the candidate.
+
+    Each is NaN when its inputs are empty (no fingertip distance; no fingertip point or no candidate point),
+    never 0: the research code's 0 for an empty candidate made every such frame look like an interaction.
+
+    Args:
+        distance: (h, w) float (float16 allowed) metres, NaN where there is no depth.
+        fingertips: (h, w) bool fingertip mask (from :func:`fingertip_mask`).
+        candidate: (h, w) bool candidate object mask.
+        points: (h, w, 3) float world points in metres, NaN where there is no depth.
+
+    Returns:
+        ``(d_static, d_object)`` as Python floats (float64).
+    """
+    fingertips = np.asarray(fingertips, dtype=bool)
+    d_tips = distance[fingertips].astype(np.float64)
+    d_tips = d_tips[np.isfinite(d_tips)]
+    d_static = float(np.median(d_tips)) if d_tips.size else float("nan")
+    d_object = float("nan")
+    tips = _finite_points(points, fingertips)
+    if tips.shape[0]:
+        target = _finite_points(points, np.asarray(candidate, dtype=bool))
+        if target.shape[0]:
+            d_object = float(np.median(_tree(target).query(tips, k=1)[0]))
+    return d_static, d_object

@@ -1,0 +1,210 @@
+"""Steps 8 and 9 (reference steps 6 and 7): interaction periods from the fingertip signals, and the best
+frame of each interaction from the stability of its candidate masks.
+
+Pure functions on numpy arrays; no Prefect, no store access. Frame indices are positions in the capture.
+
+Deliberate differences from the research code (method reference §4):
+    * the median filter ignores NaN and truncates its window at the ends (``scipy.signal.medfilt`` zero-pads,
+      which pulled the first and last samples toward 0, and propagated NaN arbitrarily);
+    * the crossing logic has hysteresis (``±hysteresis_m``), so a δ that wiggles around 0 does not toggle;
+    * an interaction already open at the first frame is detected, one still open at the end is kept (closed at
+      the last frame with a finite δ);
+    * the minimum duration is in seconds (frames / fps) and inclusive;
+    * best-frame selection includes the last pair of the stable run, accepts a run of a single pair, and
+      returns a (flagged) frame when no pair is stable instead of crashing or discarding the interaction.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from pickscan_tasks.config import BestFrameParams, InteractionParams
+
+__all__ = [
+    "BestFrame",
+    "consecutive_ious",
+    "detect_interactions",
+    "mask_iou",
+    "nan_median_filter",
+    "select_best_frame",
+]
+
+#: Slack (seconds) on the minimum-duration comparison, so that exactly ``n`` frames at ``fps`` pass a
+#: threshold of ``n / fps`` seconds whatever the floating-point rounding of either side.
+_DURATION_EPS_S = 1e-9
+
+
+def nan_median_filter(x: np.ndarray, kernel: int) -> np.ndarray:
+    """Centred running median of a 1-D signal that ignores NaN.
+
+    Output sample t is the median of the non-NaN values of ``x[t - kernel//2 : t + kernel//2 + 1]``, the window
+    truncated at both ends (no zero padding, unlike ``scipy.signal.medfilt``); NaN where the whole window is NaN.
+
+    Args:
+        x: (T,) float signal.
+        kernel: odd window length >= 1 (1 returns a copy).
+
+    Returns:
+        (T,) float64.
+    """
+    if isinstance(kernel, bool) or not isinstance(kernel, (int, np.integer)) or kernel < 1 or kernel % 2 == 0:
+        raise ValueError(f"median kernel must be an odd integer >= 1, got {kernel!r}")
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 1:
+        raise ValueError(f"signal must be 1-D, got shape {x.shape}")
+    if kernel == 1 or x.size == 0:
+        return x.copy()
+    r = kernel // 2
+    # NaN padding truncates the window at the ends, because NaN is ignored by the median.
+    padded = np.concatenate((np.full(r, np.nan), x, np.full(r, np.nan)))
+    windows = np.lib.stride_tricks.sliding_window_view(padded, kernel)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # "All-NaN slice encountered": NaN is the answer there
+        return np.nanmedian(windows, axis=1)
+
+
+def detect_interactions(
+    d_static: np.ndarray,
+    d_object: np.ndarray,
+    fps: float,
+    params: InteractionParams,
+    first_frame: int = 0,
+) -> list[tuple[int, int]]:
+    """Interaction periods: the fingertips are closer to the candidate object than to the initial scene.
+
+    Both signals are median-filtered (:func:`nan_median_filter`, ``params.median_kernel``), then
+    ``δ = d_static - d_object``. A two-state machine runs over δ: closed → open at a frame with
+    ``δ > +hysteresis_m``, open → closed at a frame with ``δ < -hysteresis_m``; NaN and values within
+    ``±hysteresis_m`` keep the state. An interaction opened at frame s and closed at frame c is ``(s, c - 1)``;
+    one still open at the end ends at the last frame whose δ is finite. Intervals lasting at least
+    ``params.min_duration_s`` (``(end - start + 1) / fps``) are kept.
+
+    Args:
+        d_static: (T',) metres, fingertips to the initial cloud, for frames ``first_frame ..``; NaN = unknown.
+        d_object: (T',) metres, fingertips to the candidate object, same frames.
+        fps: frames per second of the capture (> 0).
+        params: median kernel, hysteresis (metres), minimum duration (seconds).
+        first_frame: capture index of the signals' first sample (typically the static-phase end).
+
+    Returns:
+        ``[(start, end), ...]`` inclusive capture frame indices, in time order, non-overlapping.
+    """
+    d_static = np.asarray(d_static, dtype=np.float64)
+    d_object = np.asarray(d_object, dtype=np.float64)
+    if d_static.ndim != 1 or d_static.shape != d_object.shape:
+        raise ValueError(f"d_static {d_static.shape} and d_object {d_object.shape} must be equal-length 1-D signals")
+    if not fps > 0:
+        raise ValueError(f"fps must be > 0, got {fps!r}")
+    if d_static.size == 0:
+        return []
+    delta = nan_median_filter(d_static, params.median_kernel) - nan_median_filter(d_object, params.median_kernel)
+    h = params.hysteresis_m
+    # Decisive samples only; comparisons with NaN are False, so NaN samples are never decisive.
+    event = np.where(delta > h, 1, 0) - np.where(delta < -h, 1, 0)
+    at = np.flatnonzero(event)
+    if at.size == 0:
+        return []
+    value = event[at]
+    # The state before each decisive sample is the previous decisive sample's value (closed before the first).
+    before = np.concatenate(([-1], value[:-1]))
+    opens = at[(value == 1) & (before == -1)]
+    closes = at[(value == -1) & (before == 1)]
+    # Opens and closes alternate, starting with an open; a trailing open ends at the last finite δ.
+    ends = closes - 1
+    if opens.size > closes.size:
+        ends = np.append(ends, np.flatnonzero(np.isfinite(delta))[-1])
+    n_frames = ends - opens + 1
+    keep = n_frames / float(fps) >= params.min_duration_s - _DURATION_EPS_S
+    offset = int(first_frame)
+    return [(int(s) + offset, int(e) + offset) for s, e in zip(opens[keep], ends[keep])]
+
+
+def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two bool masks of one shape; NaN when both are empty."""
+    a = np.asarray(a, dtype=bool)
+    b = np.asarray(b, dtype=bool)
+    if a.shape != b.shape:
+        raise ValueError(f"masks differ in shape: {a.shape} vs {b.shape}")
+    union = np.count_nonzero(a | b)
+    return float(np.count_nonzero(a & b) / union) if union else float("nan")
+
+
+def consecutive_ious(masks: np.ndarray) -> np.ndarray:
+    """IoU of each mask with the next one.
+
+    Args:
+        masks: (n, h, w) bool.
+
+    Returns:
+        (n-1,) float64, element f = IoU(masks[f], masks[f+1]), NaN where both are empty; (0,) when n < 2.
+    """
+    masks = np.asarray(masks, dtype=bool)
+    if masks.ndim != 3:
+        raise ValueError(f"masks must be (n, h, w), got shape {masks.shape}")
+    if masks.shape[0] < 2:
+        return np.zeros(0, dtype=np.float64)
+    flat = masks.reshape(masks.shape[0], -1)
+    inter = np.count_nonzero(flat[:-1] & flat[1:], axis=1)
+    union = np.count_nonzero(flat[:-1] | flat[1:], axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, inter / np.maximum(union, 1), np.nan)
+
+
+@dataclass(frozen=True)
+class BestFrame:
+    """The best frame of one interaction.
+
+    Attributes:
+        frame: capture index of the best frame.
+        stable: whether it lies in a stable run (consecutive-mask IoU above the threshold).
+        run: ``(first, last)`` capture indices of the longest stable run, as the later frames of its first and
+            last pairs; None when not stable.
+        iou: the IoU of the best frame with its predecessor; NaN when it has none or both are empty.
+    """
+
+    frame: int
+    stable: bool
+    run: tuple[int, int] | None
+    iou: float
+
+
+def select_best_frame(masks: np.ndarray, start: int, params: BestFrameParams) -> BestFrame:
+    """The frame with the highest consecutive-frame IoU inside the longest stable run of an interaction.
+
+    Pair f = (frame f, frame f+1) (local indices) is stable when its IoU > ``params.iou_threshold`` (strict).
+    The longest run of consecutive stable pairs wins (ties: the earliest); inside it, the pair with the highest
+    IoU (ties: the earliest), all pairs of the run included; the best frame is that pair's later frame.
+    Without a stable pair: the later frame of the highest-IoU pair, flagged ``stable=False``; if no pair has an
+    IoU (all masks empty, or a single frame), the frame with the largest mask (ties: the earliest).
+
+    Args:
+        masks: (n, h, w) bool candidate masks of frames ``start .. start + n - 1``, n >= 1.
+        start: capture index of ``masks[0]``.
+        params: the IoU threshold.
+
+    Returns:
+        A :class:`BestFrame` in capture indices.
+    """
+    masks = np.asarray(masks, dtype=bool)
+    if masks.ndim != 3 or masks.shape[0] == 0:
+        raise ValueError(f"masks must be (n, h, w) with n >= 1, got shape {masks.shape}")
+    start = int(start)
+    ious = consecutive_ious(masks)
+    stable = ious > params.iou_threshold  # NaN compares False: two empty masks are never stable
+    if stable.any():
+        edges = np.diff(np.concatenate(([0], stable.astype(np.int8), [0])))
+        firsts = np.flatnonzero(edges == 1)
+        lasts = np.flatnonzero(edges == -1) - 1
+        k = int(np.argmax(lasts - firsts))  # first maximum: the earliest of equally long runs
+        first, last = int(firsts[k]), int(lasts[k])
+        pair = first + int(np.argmax(ious[first : last + 1]))  # the run's last pair included
+        run = (start + first + 1, start + last + 1)
+        return BestFrame(frame=start + pair + 1, stable=True, run=run, iou=float(ious[pair]))
+    if np.isfinite(ious).any():
+        pair = int(np.nanargmax(ious))
+        return BestFrame(frame=start + pair + 1, stable=False, run=None, iou=float(ious[pair]))
+    areas = np.count_nonzero(masks.reshape(masks.shape[0], -1), axis=1)
+    return BestFrame(frame=start + int(np.argmax(areas)), stable=False, run=None, iou=float("nan"))

@@ -1,0 +1,259 @@
+"""Hand-computed cases for interaction detection and best-frame selection (pickscan_tasks/interactions.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from pickscan_tasks.config import BestFrameParams, InteractionParams
+from pickscan_tasks.interactions import (
+    BestFrame,
+    consecutive_ious,
+    detect_interactions,
+    mask_iou,
+    nan_median_filter,
+    select_best_frame,
+)
+
+NAN = np.nan
+
+
+# --- nan_median_filter ----------------------------------------------------------------------------------
+
+
+def test_median_filter_hand_values_with_nan_windows():
+    x = np.array([1, 5, 2, NAN, 8, NAN, NAN, NAN, 3])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the all-NaN window must not warn
+        y = nan_median_filter(x, 3)
+    # windows: {1,5} {1,5,2} {5,2} {2,8} {8} {8} {} {3} {3}
+    np.testing.assert_array_equal(y, [3, 2, 3.5, 5, 8, 8, NAN, 3, 3])
+    assert y.dtype == np.float64
+
+
+def test_median_filter_truncates_windows_at_the_ends():
+    y = nan_median_filter(np.array([1.0, 2, 3, 4, 100]), 5)
+    # windows {1,2,3} {1,2,3,4} {1,2,3,4,100} {2,3,4,100} {3,4,100}; medfilt's zero padding would give 1 first
+    np.testing.assert_array_equal(y, [2, 2.5, 3, 3.5, 4])
+
+
+def test_median_filter_kernel_one_empty_and_all_nan():
+    x = np.array([0.5, NAN, 2.0])
+    np.testing.assert_array_equal(nan_median_filter(x, 1), x)
+    assert nan_median_filter(np.zeros(0), 11).shape == (0,)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.isnan(nan_median_filter(np.full(4, NAN), 3)).all()
+    # a window longer than the signal: every sample is the median of the whole signal
+    np.testing.assert_array_equal(nan_median_filter(np.array([3.0, 1.0, 2.0]), 11), [2, 2, 2])
+
+
+@pytest.mark.parametrize("kernel", [0, -1, 2, 10, 3.0, True])
+def test_median_filter_rejects_bad_kernels(kernel):
+    with pytest.raises(ValueError):
+        nan_median_filter(np.zeros(5), kernel)
+
+
+def test_median_filter_rejects_2d():
+    with pytest.raises(ValueError):
+        nan_median_filter(np.zeros((2, 3)), 3)
+
+
+# --- detect_interactions --------------------------------------------------------------------------------
+
+
+def raw(h: float = 0.1, min_duration_s: float = 0.0) -> InteractionParams:
+    """No filtering, so δ is exactly d_static - d_object."""
+    return InteractionParams(median_kernel=1, hysteresis_m=h, min_duration_s=min_duration_s)
+
+
+def detect(delta, params: InteractionParams, fps: float = 1.0, first_frame: int = 0):
+    delta = np.asarray(delta, dtype=float)
+    return detect_interactions(delta, np.zeros_like(delta), fps, params, first_frame)
+
+
+WIGGLE = [-1, 0.05, -0.05, 0.08, 0.5, 0.05, -0.05, 0.09, -0.5, -0.05, 0.05]
+
+
+def test_hysteresis_wiggles_inside_band_do_not_toggle():
+    # opens at 4 (0.5 > 0.1), closes at 8 (-0.5 < -0.1): frames 4..7
+    assert detect(WIGGLE, raw(0.1)) == [(4, 7)]
+
+
+def test_without_hysteresis_every_sign_change_toggles():
+    # h = 0: open 1 close 2, open 3 close 6, open 7 close 8, open 10 still open at the end
+    assert detect(WIGGLE, raw(0.0)) == [(1, 1), (3, 5), (7, 7), (10, 10)]
+
+
+def test_delta_equal_to_hysteresis_is_not_a_crossing():
+    assert detect([0.1, 0.1, -0.1, -0.1], raw(0.1)) == []
+    assert detect([0.2, 0.1, -0.1, -0.2, 0.0], raw(0.1)) == [(0, 2)]
+
+
+def test_nan_keeps_the_state():
+    assert detect([-1, 1, NAN, NAN, 1, NAN, -1, NAN], raw()) == [(1, 5)]
+    assert detect([NAN, NAN, 1, 1, -1], raw()) == [(2, 3)]
+    assert detect([NAN, -1, NAN, -1], raw()) == []
+    assert detect([NAN] * 5, raw()) == []
+
+
+def test_interaction_open_at_the_start():
+    assert detect([1, 1, 1, -1, -1], raw()) == [(0, 2)]
+
+
+def test_interaction_open_at_the_end_closes_at_last_finite_delta():
+    assert detect([-1, 1, 1, 1, NAN, NAN], raw()) == [(1, 3)]
+    assert detect([-1, 1, 0.0, 0.05], raw()) == [(1, 3)]  # inside the band at the end: still open
+
+
+def test_first_frame_offset():
+    assert detect([-1, 1, 1, -1, 1, NAN], raw(), first_frame=100) == [(101, 102), (104, 104)]
+
+
+def test_single_frame_spike_is_removed_by_the_median_filter():
+    d_static = np.full(30, 0.3)
+    d_static[10] = 1.0
+    d_object = np.full(30, 0.5)
+    filtered = InteractionParams(median_kernel=5, hysteresis_m=0.01, min_duration_s=0)
+    assert detect_interactions(d_static, d_object, 30.0, filtered) == []
+    assert detect_interactions(d_static, d_object, 30.0, raw(0.01)) == [(10, 10)]
+
+
+def test_filtered_step_keeps_its_edges_through_gaps_and_spikes():
+    d_static = np.full(30, 0.3)
+    d_object = np.full(30, 0.5)
+    d_object[10:20] = 0.1  # δ = +0.2 on frames 10..19, -0.2 elsewhere
+    d_object[14] = 0.9  # a one-frame tracking glitch
+    d_static[16] = NAN  # and a missing sample
+    d_object[25] = NAN
+    params = InteractionParams(median_kernel=5, hysteresis_m=0.005, min_duration_s=0)
+    assert detect_interactions(d_static, d_object, 30.0, params, first_frame=7) == [(17, 26)]
+
+
+def test_min_duration_boundary_at_default_100_frames_at_60_fps():
+    def signals(n_frames):
+        d_object = np.full(200, 0.5)
+        d_object[50 : 50 + n_frames] = 0.1
+        return np.full(200, 0.3), d_object
+
+    params = InteractionParams()  # kernel 11, 0.005 m, 100/60 s
+    assert detect_interactions(*signals(100), 60.0, params) == [(50, 149)]
+    assert detect_interactions(*signals(99), 60.0, params) == []
+
+
+def test_min_duration_in_seconds_at_other_frame_rates():
+    delta = [-1] + [1] * 10 + [-1]  # frames 1..10: 10 frames
+    assert detect(delta, raw(min_duration_s=10 / 30), fps=30.0) == [(1, 10)]
+    assert detect(delta, raw(min_duration_s=11 / 30), fps=30.0) == []
+    assert detect(delta, raw(min_duration_s=1.0), fps=10.0) == [(1, 10)]
+
+
+def test_several_interactions_some_too_short():
+    delta = [1, 1, 1, -1, 1, -1, -1, 1, 1, 1, 1, -1]
+    assert detect(delta, raw(min_duration_s=3.0)) == [(0, 2), (7, 10)]
+
+
+def test_detect_interactions_input_errors():
+    with pytest.raises(ValueError):
+        detect_interactions(np.zeros(4), np.zeros(5), 30.0, raw())
+    with pytest.raises(ValueError):
+        detect_interactions(np.zeros(4), np.zeros(4), 0.0, raw())
+    with pytest.raises(ValueError):  # the configuration allows an even kernel; the filter does not
+        detect_interactions(np.zeros(4), np.zeros(4), 30.0, InteractionParams(median_kernel=4))
+    assert detect_interactions(np.zeros(0), np.zeros(0), 30.0, raw()) == []
+
+
+# --- IoU ------------------------------------------------------------------------------------------------
+
+
+def test_mask_iou_hand_values():
+    a = np.zeros((3, 4), dtype=bool)
+    b = np.zeros((3, 4), dtype=bool)
+    a[0:2, 0:2] = True
+    b[0:2, 1:3] = True  # overlap 2, union 6
+    assert mask_iou(a, b) == pytest.approx(1 / 3)
+    assert mask_iou(a, a) == 1.0
+    assert mask_iou(a, np.zeros_like(a)) == 0.0
+    assert math.isnan(mask_iou(np.zeros_like(a), np.zeros_like(a)))
+    with pytest.raises(ValueError):
+        mask_iou(a, np.zeros((4, 3), bool))
+
+
+def test_consecutive_ious():
+    a = np.zeros((3, 4), dtype=bool)
+    b = np.zeros((3, 4), dtype=bool)
+    a[0:2, 0:2] = True
+    b[0:2, 1:3] = True
+    empty = np.zeros_like(a)
+    ious = consecutive_ious(np.stack([a, b, empty, empty, a]))
+    np.testing.assert_allclose(ious, [1 / 3, 0.0, NAN, 0.0])
+    assert consecutive_ious(a[None]).shape == (0,)
+
+
+# --- select_best_frame ----------------------------------------------------------------------------------
+
+
+def prefix_masks(sizes) -> np.ndarray:
+    """Mask f = the first sizes[f] pixels of a 1x100 image, so IoU(f, f+1) = min/max of the sizes."""
+    masks = np.zeros((len(sizes), 1, 100), dtype=bool)
+    for f, s in enumerate(sizes):
+        masks[f, 0, :s] = True
+    return masks
+
+
+THRESHOLD = BestFrameParams()  # 0.75
+
+
+def test_longest_run_tie_goes_to_earliest_and_its_last_pair_counts():
+    # pair IoUs: .5 | .9 .9 .95 | .42 | 1.0 .95 .95 | .5  -> two runs of 3 pairs; the earliest wins, and its
+    # maximum is its last pair (the reference's off-by-one skipped it and the 1.0 of the later run is ignored)
+    masks = prefix_masks([50, 100, 90, 100, 95, 40, 40, 38, 40, 20])
+    best = select_best_frame(masks, 100, THRESHOLD)
+    assert best == BestFrame(frame=104, stable=True, run=(102, 104), iou=0.95)
+
+
+def test_best_frame_ties_inside_run_go_to_earliest():
+    best = select_best_frame(prefix_masks([100, 90, 100, 90, 100]), 10, THRESHOLD)
+    assert best == BestFrame(frame=11, stable=True, run=(11, 14), iou=0.9)
+
+
+def test_longest_run_beats_a_higher_iou_elsewhere():
+    # .99 | .1 | .9 1.0 1.0 1.0: the 4-pair run wins, its first 1.0 is pair 3
+    best = select_best_frame(prefix_masks([100, 99, 10, 9, 9, 9, 9]), 0, THRESHOLD)
+    assert best == BestFrame(frame=4, stable=True, run=(3, 6), iou=1.0)
+
+
+def test_single_pair_run_is_valid():
+    best = select_best_frame(prefix_masks([100, 50, 48, 10]), 20, THRESHOLD)  # .5 .96 .208
+    assert best == BestFrame(frame=22, stable=True, run=(22, 22), iou=0.96)
+
+
+def test_threshold_is_strict_and_unstable_fallback_takes_highest_iou():
+    best = select_best_frame(prefix_masks([100, 75]), 5, THRESHOLD)
+    assert best == BestFrame(frame=6, stable=False, run=None, iou=0.75)
+    best = select_best_frame(prefix_masks([100, 50, 60, 10]), 5, BestFrameParams(iou_threshold=0.9))
+    assert (best.frame, best.stable, best.run) == (7, False, None)
+    assert best.iou == pytest.approx(50 / 60)
+
+
+def test_unstable_fallback_ignores_empty_pairs():
+    best = select_best_frame(prefix_masks([0, 0, 10, 5]), 0, THRESHOLD)  # nan, 0, .5
+    assert best == BestFrame(frame=3, stable=False, run=None, iou=0.5)
+
+
+def test_all_empty_masks_and_single_frame():
+    best = select_best_frame(prefix_masks([0, 0, 0]), 30, THRESHOLD)
+    assert (best.frame, best.stable, best.run) == (30, False, None) and math.isnan(best.iou)
+    best = select_best_frame(prefix_masks([7]), 30, THRESHOLD)
+    assert (best.frame, best.stable, best.run) == (30, False, None) and math.isnan(best.iou)
+    with pytest.raises(ValueError):
+        select_best_frame(np.zeros((0, 2, 2), bool), 0, THRESHOLD)
+
+
+def test_best_frame_is_frozen():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        BestFrame(frame=1, stable=True, run=(1, 1), iou=1.0).frame = 2  # type: ignore[misc]
