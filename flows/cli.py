@@ -44,6 +44,10 @@ def main(verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Show Pre
     # dashboard keeps the full logs). Set before Prefect is imported, which commands do lazily.
     if not verbose:
         os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "ERROR")
+        # The temporary server's own shutdown races (events still being flushed when the command ends) are
+        # logged as errors by its subprocess; they are harmless and not the user's concern.
+        os.environ.setdefault("PREFECT_LOGGING_SERVER_LEVEL", "CRITICAL")
+        os.environ.setdefault("PREFECT_LOGGING_ROOT_LEVEL", "CRITICAL")
 
 
 def _fail(message: str) -> None:
@@ -110,6 +114,36 @@ def ingest(
 
     ref = _run_guarded(ingest_flow, scan, out, cfg.ingest, overwrite)
     _print_summary(ref.store, as_json)
+
+
+@app.command()
+def run(
+    scan: Annotated[Path, typer.Argument(help="A .r3d file, a folder of a supported layout, or an existing scan store.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Run folder: scan.zarr, params.yaml, timings.json, discovery.json.")],
+    config: ConfigOpt = None,
+    set_: SetOpt = [],
+    until: Annotated[str, typer.Option(help="Last stage to run: discovery.")] = "discovery",
+) -> None:
+    """Process a capture: discover the handled objects (every step a cached Prefect task)."""
+    cfg = _load(config, set_)
+    from flows.process_scan import process_scan
+
+    discovery = _run_guarded(process_scan, scan, out, cfg, until)
+    _print_discovery(out, discovery)
+
+
+def _print_discovery(run_dir: Path, discovery: dict) -> None:
+    timings = json.loads((run_dir / "timings.json").read_text())
+    fps = discovery["fps"]
+    table = Table(title=f"{len(discovery['interactions'])} interaction(s); static phase ends at frame {discovery['static_end_frame']} ({discovery['static_end_frame'] / fps:.1f} s)")
+    for col in ("id", "start", "end", "best frame", "seconds", "stable"):
+        table.add_column(col, justify="right")
+    for i in discovery["interactions"]:
+        table.add_row(str(i["id"]), str(i["start"]), str(i["end"]), str(i["best_frame"]), f"{(i['end'] - i['start'] + 1) / fps:.1f}", "yes" if i["stable"] else "no")
+    console.print(table)
+    total = timings["total"]
+    cached = sum(1 for t in timings.values() if t.get("cached"))
+    console.print(f"{total['frames']} frames in {total['seconds']:.1f} s ({total['frames'] / max(total['seconds'], 1e-9):.0f} frames/s), {cached} step(s) from the cache; outputs in {run_dir}")
 
 
 @app.command()

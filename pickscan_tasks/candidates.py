@@ -1,7 +1,7 @@
 """Step 7 (reference step 5 and the signals of step 6): the candidate object mask of a frame and the two
 fingertip distance signals.
 
-Pure functions on numpy arrays; the Prefect task wrapper that reads frames from the store lives elsewhere.
+Pure functions on numpy arrays, and the Prefect task that runs them over the store's frames.
 
 Conventions:
     * images are (h, w) with rows = image rows v (down) and columns = u (right);
@@ -25,9 +25,14 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from pickscan_tasks.config import CandidateParams
+from prefect import task
 
-__all__ = ["candidate_mask", "choose_blob", "fingertip_mask", "fingertip_signals", "split_blobs"]
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, frame_chunks, writing_step
+from pickscan_tasks.config import CandidateParams, MovingParams
+from pickscan_tasks.initial_cloud import world_points
+from pickscan_tasks.progress import frame_progress
+
+__all__ = ["candidate_mask", "candidates_task", "choose_blob", "fingertip_mask", "fingertip_signals", "split_blobs"]
 
 #: Tolerance on the band's row cutoff, so that ``0.1 * 30 = 3.0000000000000004`` does not add a row and
 #: ``2.9999999999999996`` does not lose one.
@@ -256,3 +261,33 @@ def fingertip_signals(
         if target.shape[0]:
             d_object = float(np.median(_tree(target).query(tips, k=1)[0]))
     return d_static, d_object
+
+
+@task(name="candidates", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
+def candidates_task(arm_ref: StoreRef, moving_ref: StoreRef, params: CandidateParams, moving: MovingParams, fingerprint: str) -> StoreRef:
+    """``candidates/mask`` (T,h,w) bool and the signals ``candidates/d_static``, ``candidates/d_object`` (T,) metres."""
+    with writing_step(arm_ref.store, "candidates", params.model_dump(mode="json"), fingerprint) as (store, group, _):
+        T = store.num_frames
+        masks = store.create_frame_array(group, "mask", "bool", store.frame_size, fill_value=False)
+        d_static = np.full(T, np.nan)
+        d_object = np.full(T, np.nan)
+        poses = np.asarray(store.root["poses"]["refined"][...])
+        depth, distance, arm = store.input["depth"], store.root["moving"]["distance"], store.root["arm"]["mask"]
+        with frame_progress("candidates", T) as advance:
+            for a, b in frame_chunks(store):
+                dist_chunk, arm_chunk, depth_chunk = np.asarray(distance[a:b]), np.asarray(arm[a:b]), depth[a:b]
+                out = np.zeros(dist_chunk.shape, bool)
+                for i in range(b - a):
+                    if not arm_chunk[i].any():
+                        continue  # no hand, no interaction: the reference's "largest blob" fallback only adds noise
+                    points = world_points(depth_chunk[i], store.K, poses[a + i], moving.depth_trunc_m)
+                    with np.errstate(invalid="ignore"):
+                        is_moving = dist_chunk[i] >= moving.rho_m
+                    out[i] = candidate_mask(is_moving, arm_chunk[i], points, params)
+                    tips = fingertip_mask(arm_chunk[i], params.fingertip_band)
+                    d_static[a + i], d_object[a + i] = fingertip_signals(dist_chunk[i], tips, out[i], points)
+                masks[a:b] = out
+                advance(b - a)
+        group.create_array("d_static", data=d_static)
+        group.create_array("d_object", data=d_object)
+    return StoreRef(store=arm_ref.store, group="candidates", fingerprint=fingerprint)

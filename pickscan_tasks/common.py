@@ -2,8 +2,16 @@
 
 from __future__ import annotations
 
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import zarr
 from prefect.cache_policies import INPUTS, TASK_SOURCE
 from pydantic import BaseModel, ConfigDict
+
+from storage.store import ScanStore
 
 #: Keyed on the task's inputs and its source code, never on the run id, so that a second run with the
 #: same inputs is served from the cache. Inputs are small (paths, fingerprints, parameter objects).
@@ -24,3 +32,34 @@ class StoreRef(BaseModel):
     store: str
     group: str
     fingerprint: str
+
+
+def step_fingerprint(step: str, *parts: object) -> str:
+    """Fingerprint of a step's inputs: its name, its upstream references and its parameter sections."""
+    from storage.fingerprint import fingerprint_record
+
+    def plain(p: object) -> object:
+        return p.model_dump(mode="json") if isinstance(p, BaseModel) else p
+
+    return fingerprint_record({"step": step, "parts": [plain(p) for p in parts]})
+
+
+@contextmanager
+def writing_step(store_path: str, step: str, params: dict, fingerprint: str) -> Iterator[tuple[ScanStore, zarr.Group, dict]]:
+    """Open the store, start group ``step`` (incomplete), yield ``(store, group, extra_attrs)``; on success record
+    ``extra_attrs`` and the compute time, then mark the group complete (last). On failure the group stays
+    incomplete, so nothing half-written is ever taken for a result."""
+    store = ScanStore.open(Path(store_path))
+    group = store.begin_step(step, params=params, input_fingerprint=fingerprint)
+    extra: dict = {}
+    started = time.perf_counter()
+    yield store, group, extra
+    store.mark_complete(step, compute_s=round(time.perf_counter() - started, 3), **extra)
+
+
+def frame_chunks(store: ScanStore, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, int]]:
+    """The store's chunk-aligned frame ranges clipped to [start, stop)."""
+    stop = store.num_frames if stop is None else stop
+    for a, b in store.frame_ranges():
+        if b > start and a < stop:
+            yield max(a, start), min(b, stop)

@@ -7,10 +7,10 @@ and save the resolved result beside every run's outputs with :func:`dump_config`
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 
 class Section(BaseModel):
@@ -38,11 +38,187 @@ class IngestParams(Section):
     """IMU sidecar CSV; by default found beside a ``.r3d`` as ``<stem>.imu.csv`` or ``imu.csv``."""
 
 
+#: The reference's pixel thresholds are for the 192x256 iPhone depth image; ours are fractions of the
+#: image area so that they mean the same at any working resolution.
+REFERENCE_IMAGE_AREA = 192 * 256
+
+
+class ArmParams(Section):
+    """Arm (hand and forearm) segmentation."""
+
+    backend: Literal["appearance", "onnx", "gt"] = "appearance"
+    """``appearance``: learned from the scan itself, no weights; ``onnx``: a user-supplied model; ``gt``: a synthetic
+    scan's ground truth (ablations)."""
+
+    onnx_model: Path | None = None
+    """ONNX model for the ``onnx`` backend: input (1,3,h,w) float32 RGB in [0,1], output (1,1,h,w) or (1,2,h,w) arm scores."""
+
+    onnx_threshold: float = Field(0.5, ge=0, le=1)
+    """Probability above which an ONNX output pixel is arm."""
+
+    gt_path: Path | None = None
+    """Ground-truth store for the ``gt`` backend; by default ``gt.zarr`` beside the capture."""
+
+    learn_s: float = Field(1.5, gt=0)
+    """Seconds after the arm's entry whose moving, border-connected pixels teach the arm's colours."""
+
+    color_bins: int = Field(16, ge=4, le=64)
+    """Bins per channel of the colour histograms of arm and scene."""
+
+    log_odds: float = Field(0.0)
+    """A moving pixel is arm when log P(colour | arm) - log P(colour | not arm) exceeds this."""
+
+    min_area_fraction: float = Field(200 / REFERENCE_IMAGE_AREA, ge=0, lt=1)
+    """Arm components smaller than this fraction of the image are dropped."""
+
+
+class StaticParams(Section):
+    """End of the static phase (the first frame with an arm)."""
+
+    arm_area_fraction: float = Field(1000 / REFERENCE_IMAGE_AREA, gt=0, lt=1)
+    """A frame has an arm when its arm mask covers more than this fraction of the image (reference: 1000 px at 192x256)."""
+
+    bootstrap_s: float = Field(2.0, gt=0)
+    """Seconds at the start assumed free of the arm, fused into the bootstrap cloud that finds the arm's entry."""
+
+    min_consecutive: int = Field(3, ge=1)
+    """The arm must be present in this many consecutive frames, so one noisy frame does not end the static phase."""
+
+    guard_s: float = Field(0.5, ge=0)
+    """The initial cloud fuses frames up to this long before the static phase's end: the arm's first sliver
+    enters the view before its area passes the threshold, and must not become part of the scene."""
+
+
+class PoseParams(Section):
+    """Camera pose refinement against the initial scene."""
+
+    refine: bool = True
+    """Refine the device poses by point-to-plane ICP of static pixels against the initial cloud."""
+
+    keyframe_interval_s: float = Field(0.25, gt=0)
+    """Refine one frame per this many seconds and interpolate the correction between them (VIO drift is slow)."""
+
+    max_correspondence_m: float = Field(0.03, gt=0)
+    """ICP correspondence distance."""
+
+    iterations: int = Field(8, ge=1)
+    """ICP iterations per refined frame."""
+
+    sample_points: int = Field(1500, ge=100)
+    """Static points per frame used for ICP (random, seeded)."""
+
+
+class InitialCloudParams(Section):
+    """The initial (static-phase) point cloud and its distance structure."""
+
+    def frame_stride(self, fps: float) -> int:
+        """Fuse every this-many-th static frame."""
+        return max(1, int(round(fps / self.fuse_fps)))
+
+    voxel_m: float = Field(0.01, gt=0)
+    """Voxel size of the fused cloud and of the distance grid (reference: 0.01 m)."""
+
+    fuse_fps: float = Field(20.0, gt=0)
+    """Static frames are fused at about this rate (every round(fps / fuse_fps)-th frame, at least every frame)."""
+
+    depth_trunc_m: float = Field(3.0, gt=0)
+    """Points farther than this from the camera are not fused (reference: Open3D's default 3 m)."""
+
+    min_views: int = Field(2, ge=1)
+    """A voxel enters the cloud only if this many fused frames saw it (removes flying pixels and noise)."""
+
+    min_confidence: int = Field(1, ge=0, le=2)
+    """Pixels with a lower depth confidence (0 low, 1 medium, 2 high) are not fused; ignored without confidence."""
+
+    grid_margin_m: float = Field(0.15, gt=0)
+    """The distance grid extends this far beyond the cloud; distances of points farther out are upper bounds."""
+
+    max_grid_cells: int = Field(40_000_000, ge=1_000_000)
+    """Largest distance grid (cells); a larger scene gets coarser cells (about 4 bytes per cell, plus 12 while building)."""
+
+
+class MovingParams(Section):
+    """Per-pixel distance to the initial cloud (the moving mask is that distance above a threshold)."""
+
+    rho_m: float = Field(0.02, gt=0)
+    """A pixel is moving when its 3D point is at least this far from the initial cloud (reference: 0.02 m)."""
+
+    depth_trunc_m: float = Field(3.0, gt=0)
+    """Pixels deeper than this have no point (and are not moving)."""
+
+
+class CandidateParams(Section):
+    """Candidate object mask per frame: moving minus arm, split into blobs, the blob nearest the fingertips."""
+
+    min_blob_fraction: float = Field(100 / REFERENCE_IMAGE_AREA, ge=0, lt=1)
+    """Blobs smaller than this fraction of the image are dropped (reference: 100 px at 192x256)."""
+
+    connectivity: Literal[4, 8] = 4
+    """Pixel connectivity of blobs (reference: 4)."""
+
+    fingertip_band: float = Field(0.10, gt=0, le=1)
+    """Fingertips = the arm mask's rows in the top this-fraction of its vertical extent."""
+
+    arm_dilation_px: int = Field(1, ge=0)
+    """The arm mask is dilated by this many pixels before it is removed (its edge pixels are mixed)."""
+
+
+class InteractionParams(Section):
+    """Interaction periods from the two fingertip distance signals."""
+
+    median_kernel: int = Field(11, ge=1)
+    """Length (frames, odd) of the NaN-aware median filter of both signals (reference: 11)."""
+
+    @field_validator("median_kernel")
+    @classmethod
+    def _odd(cls, value: int) -> int:
+        if value % 2 == 0:
+            raise ValueError("must be odd")
+        return value
+
+    hysteresis_m: float = Field(0.005, ge=0)
+    """An interaction opens when d_static - d_object rises above +this and closes when it falls below -this."""
+
+    min_duration_s: float = Field(100 / 60, ge=0)
+    """Shorter interactions are dropped (reference: more than 100 frames at 60 fps)."""
+
+
+class BestFrameParams(Section):
+    """The best frame of each interaction: highest consecutive-frame IoU in the longest stable run."""
+
+    iou_threshold: float = Field(0.75, ge=0, le=1)
+    """Consecutive candidate masks with IoU above this are stable (reference: 0.75)."""
+
+
 class PickScanConfig(Section):
     """Every parameter of a run, by stage."""
 
     ingest: IngestParams = IngestParams()
     """Reading the capture."""
+
+    arm: ArmParams = ArmParams()
+    """Arm segmentation."""
+
+    static: StaticParams = StaticParams()
+    """End of the static phase."""
+
+    poses: PoseParams = PoseParams()
+    """Camera pose refinement."""
+
+    initial_cloud: InitialCloudParams = InitialCloudParams()
+    """Initial point cloud."""
+
+    moving: MovingParams = MovingParams()
+    """Moving distance."""
+
+    candidates: CandidateParams = CandidateParams()
+    """Candidate object masks."""
+
+    interactions: InteractionParams = InteractionParams()
+    """Interaction detection."""
+
+    best_frame: BestFrameParams = BestFrameParams()
+    """Best-frame selection."""
 
 
 class ConfigError(ValueError):

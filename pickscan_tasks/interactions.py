@@ -20,7 +20,9 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+from prefect import task
 
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
 from pickscan_tasks.config import BestFrameParams, InteractionParams
 
 __all__ = [
@@ -208,3 +210,36 @@ def select_best_frame(masks: np.ndarray, start: int, params: BestFrameParams) ->
         return BestFrame(frame=start + pair + 1, stable=False, run=None, iou=float(ious[pair]))
     areas = np.count_nonzero(masks.reshape(masks.shape[0], -1), axis=1)
     return BestFrame(frame=start + int(np.argmax(areas)), stable=False, run=None, iou=float("nan"))
+
+
+@task(name="interactions", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
+def interactions_task(candidates_ref: StoreRef, static_ref: StoreRef, params: InteractionParams, fingerprint: str) -> StoreRef:
+    """Group ``interactions`` with attribute ``periods``: inclusive ``[start, end]`` frame pairs."""
+    with writing_step(candidates_ref.store, "interactions", params.model_dump(mode="json"), fingerprint) as (store, _, attrs):
+        start = int(store.root["static"].attrs["static_end_frame"])
+        g = store.root["candidates"]
+        d_static, d_object = np.asarray(g["d_static"][...]), np.asarray(g["d_object"][...])
+        periods = detect_interactions(d_static[start:], d_object[start:], store.fps, params, first_frame=start) if start < store.num_frames else []
+        attrs["periods"] = [[int(a), int(b)] for a, b in periods]
+    return StoreRef(store=candidates_ref.store, group="interactions", fingerprint=fingerprint)
+
+
+@task(name="best-frames", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
+def best_frames_task(interactions_ref: StoreRef, candidates_ref: StoreRef, params: BestFrameParams, fingerprint: str) -> StoreRef:
+    """Group ``best_frames`` with attribute ``interactions``: ``{id, start, end, best_frame, stable, iou}``.
+
+    An interaction whose candidate mask is empty in every frame has nothing to track and is dropped (its
+    period is kept in ``dropped``)."""
+    with writing_step(interactions_ref.store, "best_frames", params.model_dump(mode="json"), fingerprint) as (store, _, attrs):
+        masks = store.root["candidates"]["mask"]
+        kept, dropped = [], []
+        for start, end in store.root["interactions"].attrs["periods"]:
+            span = np.asarray(masks[start : end + 1])
+            if not span.any():
+                dropped.append([start, end])
+                continue
+            best = select_best_frame(span, start, params)
+            iou = None if not np.isfinite(best.iou) else round(float(best.iou), 4)
+            kept.append({"id": len(kept), "start": start, "end": end, "best_frame": best.frame, "stable": best.stable, "iou": iou})
+        attrs.update(interactions=kept, dropped=dropped)
+    return StoreRef(store=interactions_ref.store, group="best_frames", fingerprint=fingerprint)

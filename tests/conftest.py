@@ -43,3 +43,9 @@ def prefect_server():
 def small_r3d(tmp_path) -> Path:
     """A 6-frame capture: 96x128 JPEG RGB, 24x32 depth, with confidence."""
     return write_test_r3d(tmp_path / "small.r3d", num_frames=6)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    import shutil
+
+    shutil.rmtree(_PREFECT_HOME, ignore_errors=True)

@@ -1,0 +1,115 @@
+"""The main flow: a capture in, discovered interactions (and later objects) out, every step a cached task."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import time
+from pathlib import Path
+
+from prefect import flow
+from prefect.artifacts import create_table_artifact
+
+from flows.ingest import ingest_flow
+from pickscan_tasks.arm import arm_task
+from pickscan_tasks.candidates import candidates_task
+from pickscan_tasks.common import StoreRef, step_fingerprint
+from pickscan_tasks.config import PickScanConfig, dump_config
+from pickscan_tasks.initial_cloud import initial_cloud_task
+from pickscan_tasks.interactions import best_frames_task, interactions_task
+from pickscan_tasks.moving import moving_task
+from pickscan_tasks.poses import refine_poses_task
+from pickscan_tasks.static_phase import static_end_task
+from storage.errors import ScanInputError
+from storage.readers import detect_layout
+from storage.store import INPUT_GROUP, ScanStore
+
+STAGES = ("discovery",)
+
+
+class _Steps:
+    """Runs step tasks with a refreshed cache where the store lacks the step's output, and times them."""
+
+    def __init__(self, store: str) -> None:
+        self.store = store
+        self.timings: dict[str, dict] = {}
+
+    def __call__(self, task, group: str, refs: tuple[StoreRef, ...], *params) -> StoreRef:
+        fingerprint = step_fingerprint(group, *[r.fingerprint for r in refs], *params)
+        current = ScanStore.open(Path(self.store), mode="r").step_is_complete(group, fingerprint)
+        started = time.perf_counter()
+        state = task.with_options(refresh_cache=not current)(*refs, *params, fingerprint=fingerprint, return_state=True)
+        ref = state.result()
+        store = ScanStore.open(Path(self.store), mode="r")
+        self.timings[group] = {
+            "seconds": round(time.perf_counter() - started, 3),
+            "compute_s": store.root[group].attrs.get("compute_s"),
+            "cached": state.is_completed() and state.name == "Cached",
+            "frames": store.num_frames,
+        }
+        return ref
+
+
+def _input_ref(scan: Path, store_path: Path, config: PickScanConfig) -> StoreRef:
+    if detect_layout(scan) != "store":
+        return ingest_flow(scan, store_path, config.ingest, overwrite=True)
+    if Path(scan).resolve() != store_path.resolve():
+        shutil.rmtree(store_path, ignore_errors=True)
+        shutil.copytree(scan, store_path)
+    store = ScanStore.open(store_path)
+    return StoreRef(store=str(store_path), group=INPUT_GROUP, fingerprint=store.input.attrs["input_fingerprint"])
+
+
+@flow(name="process-scan", flow_run_name="process {scan}")
+def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanConfig(), until: str = "discovery") -> dict:
+    """Process one capture into ``run_dir``: ``scan.zarr``, ``params.yaml``, ``timings.json``, ``discovery.json``.
+
+    Args:
+        scan: a ``.r3d``, a folder of a supported layout, or an existing scan store.
+        run_dir: the run's output folder (created).
+        config: every parameter; saved resolved as ``params.yaml``.
+        until: the last stage to run (``discovery``).
+
+    Returns:
+        The content of ``discovery.json``.
+    """
+    if until not in STAGES:
+        raise ScanInputError("--until", f"stage {until!r} is not available yet; choose one of {', '.join(STAGES)}")
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    dump_config(config, run_dir / "params.yaml")
+    store_path = run_dir / "scan.zarr"
+    started = time.perf_counter()
+    inp = _input_ref(Path(scan), store_path, config)
+    step = _Steps(inp.store)
+    step.timings["ingest"] = {"seconds": round(time.perf_counter() - started, 3), "frames": ScanStore.open(store_path, mode="r").num_frames}
+    c = config
+    static = step(static_end_task, "static", (inp,), c.static, c.initial_cloud, c.moving)
+    cloud = step(initial_cloud_task, "initial_cloud", (static,), c.initial_cloud, c.static.guard_s)
+    poses = step(refine_poses_task, "poses", (cloud,), c.poses, c.moving.depth_trunc_m)
+    moving = step(moving_task, "moving", (poses, cloud), c.moving)
+    arm = step(arm_task, "arm", (moving, static), c.arm, c.moving.rho_m, c.moving.depth_trunc_m)
+    candidates = step(candidates_task, "candidates", (arm, moving), c.candidates, c.moving)
+    interactions = step(interactions_task, "interactions", (candidates, static), c.interactions)
+    step(best_frames_task, "best_frames", (interactions, candidates), c.best_frame)
+
+    store = ScanStore.open(store_path, mode="r")
+    discovery = {
+        "fps": store.fps,
+        "static_end_frame": int(store.root["static"].attrs["static_end_frame"]),
+        "interactions": [
+            {k: i[k] for k in ("id", "start", "end", "best_frame")} | {"stable": i["stable"]}
+            for i in store.root["best_frames"].attrs["interactions"]
+        ],
+    }
+    (run_dir / "discovery.json").write_text(json.dumps(discovery, indent=2) + "\n")
+    step.timings["total"] = {"seconds": round(time.perf_counter() - started, 3), "frames": store.num_frames}
+    (run_dir / "timings.json").write_text(json.dumps(step.timings, indent=2) + "\n")
+    key = re.sub(r"[^a-z0-9-]+", "-", f"discovery-{Path(scan).stem}".lower()).strip("-")
+    create_table_artifact(
+        key=key,
+        table=discovery["interactions"] or [{"id": None, "start": None, "end": None, "best_frame": None, "stable": None}],
+        description=f"Interactions found in {scan} (static phase ends at frame {discovery['static_end_frame']}).",
+    )
+    return discovery

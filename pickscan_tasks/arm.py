@@ -1,0 +1,306 @@
+"""Step 2: arm (hand + forearm) segmentation, behind one interface with three backends.
+
+* ``appearance`` (default, no weights): the arm's colours are learned from the scan itself. Right after the
+  static phase ends, whatever is in front of the known scene and connected to the image border can only be
+  the arm (nothing has been touched yet); its colours against the scene's colours give a per-colour
+  log-odds table. In every later frame the arm is the moving (or depth-less) pixels whose colour says arm,
+  in components that reach the image border (the arm enters the view from its edge).
+* ``onnx``: a user-supplied segmentation model run with onnxruntime.
+* ``gt``: the arm of a synthetic scan's ground truth, for ablations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+from prefect import task
+
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, frame_chunks, writing_step
+from pickscan_tasks.config import ArmParams
+from pickscan_tasks.initial_cloud import load_grid, world_points
+from pickscan_tasks.moving import occluders
+from pickscan_tasks.progress import frame_progress
+from storage.errors import ScanInputError
+from storage.ground_truth import GroundTruth
+from storage.store import ScanStore
+
+#: Laplace smoothing of the colour histograms (counts added to every bin).
+HISTOGRAM_PRIOR = 1.0
+
+
+class ArmSegmenter(Protocol):
+    """Anything that turns a chunk of frames into arm masks."""
+
+    def segment(self, rgb: np.ndarray, distance: np.ndarray, start: int) -> np.ndarray:
+        """(n,h,w,3) uint8 RGB and (n,h,w) float16 moving distance of frames start.. -> (n,h,w) bool arm masks."""
+        ...
+
+
+def colour_bins(rgb: np.ndarray, bins: int) -> np.ndarray:
+    """Histogram bin index of each pixel, in YCrCb with ``bins`` levels per channel (luma coarser by 2).
+
+    Chroma carries most of the arm/scene difference and is less affected by shading than RGB.
+
+    Args:
+        rgb: (..., 3) uint8 RGB.
+
+    Returns:
+        (...) int32 indices in [0, (bins//2) * bins * bins).
+    """
+    shape = rgb.shape[:-1]
+    ycc = cv2.cvtColor(np.ascontiguousarray(rgb.reshape(-1, 1, 3)), cv2.COLOR_RGB2YCrCb).reshape(-1, 3).astype(np.int32)
+    y = ycc[:, 0] * (bins // 2) // 256
+    cr = ycc[:, 1] * bins // 256
+    cb = ycc[:, 2] * bins // 256
+    return ((y * bins + cr) * bins + cb).reshape(shape)
+
+
+@dataclass(frozen=True)
+class ColourModel:
+    """Per-colour log-odds of "arm" against "not arm".
+
+    Attributes:
+        log_odds: (bins//2 * bins * bins,) float32, log P(colour | arm) - log P(colour | not arm).
+        bins: levels per chroma channel.
+    """
+
+    log_odds: np.ndarray
+    bins: int
+
+    @classmethod
+    def learn(cls, arm_rgb: np.ndarray, scene_rgb: np.ndarray, bins: int) -> ColourModel:
+        """From (N,3) uint8 arm pixels and (M,3) uint8 scene pixels."""
+        size = (bins // 2) * bins * bins
+        arm = np.bincount(colour_bins(arm_rgb, bins).ravel(), minlength=size) + HISTOGRAM_PRIOR
+        scene = np.bincount(colour_bins(scene_rgb, bins).ravel(), minlength=size) + HISTOGRAM_PRIOR
+        log_odds = np.log(arm / arm.sum()) - np.log(scene / scene.sum())
+        return cls(log_odds=log_odds.astype(np.float32), bins=bins)
+
+    def score(self, rgb: np.ndarray) -> np.ndarray:
+        """(...,3) uint8 -> (...) float32 log-odds."""
+        return self.log_odds[colour_bins(rgb, self.bins)]
+
+
+#: An arm component must come this close to the image border (fraction of the image's width/height): arms
+#: enter the view from its edge, but their depth or colour may fade out in the last few pixels.
+BORDER_MARGIN = 0.08
+
+
+def _near_border(stats: np.ndarray, h: int, w: int) -> np.ndarray:
+    x, y, bw, bh = stats[:, 0], stats[:, 1], stats[:, 2], stats[:, 3]
+    mx, my = BORDER_MARGIN * w, BORDER_MARGIN * h
+    return (x <= mx) | (y <= my) | (x + bw >= w - mx) | (y + bh >= h - my)
+
+
+def border_components(mask: np.ndarray, min_area: int) -> np.ndarray:
+    """Keep the 8-connected components of ``mask`` (h,w bool) that reach within :data:`BORDER_MARGIN` of the
+    image border and have at least ``min_area`` pixels."""
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros(mask.shape, bool)
+    h, w = mask.shape
+    keep = _near_border(stats, h, w) & (stats[:, 4] >= min_area)
+    keep[0] = False
+    return keep[labels]
+
+
+_CLOSE = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+_GROUP = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
+
+
+def appearance_arm_mask(rgb: np.ndarray, distance: np.ndarray, model: ColourModel, rho: float, params: ArmParams) -> np.ndarray:
+    """Arm mask of one frame from its colours and its moving distance.
+
+    Args:
+        rgb: (h,w,3) uint8.
+        distance: (h,w) float distance to the initial cloud, NaN without depth.
+        model: the learned colour model.
+        rho: moving threshold in metres.
+
+    Returns:
+        (h,w) bool.
+    """
+    h, w = distance.shape
+    with np.errstate(invalid="ignore"):
+        off_scene = ~(distance < rho)  # moving, or no depth (dark sleeves drop out of LiDAR depth)
+    arm_colour = model.score(rgb) > params.log_odds
+    candidate = cv2.morphologyEx((arm_colour & off_scene).astype(np.uint8), cv2.MORPH_CLOSE, _CLOSE).astype(bool)
+    # Group fragments a few pixels apart (shading and depth holes split thin forearms) before the area test.
+    groups = border_components(cv2.dilate(candidate.astype(np.uint8), _GROUP).astype(bool), 0)
+    n, labels = cv2.connectedComponents(groups.astype(np.uint8), connectivity=8)
+    area = np.bincount(labels[candidate], minlength=n)
+    keep = area >= int(round(params.min_area_fraction * h * w))
+    keep[0] = False
+    arm = candidate & keep[labels]
+    # A depth-less colour blob alone is not an arm: require real moving pixels in it.
+    with np.errstate(invalid="ignore"):
+        if not (arm & (distance >= rho)).any():
+            return np.zeros((h, w), bool)
+    return arm
+
+
+@dataclass
+class AppearanceSegmenter:
+    """The ``appearance`` backend with a learned :class:`ColourModel`; arm-free before ``static_end``."""
+
+    model: ColourModel
+    static_end: int
+    rho: float
+    params: ArmParams
+
+    def segment(self, rgb: np.ndarray, distance: np.ndarray, start: int) -> np.ndarray:
+        out = np.zeros(distance.shape, bool)
+        for i in range(len(rgb)):
+            if start + i >= self.static_end:
+                out[i] = appearance_arm_mask(rgb[i], distance[i], self.model, self.rho, self.params)
+        return out
+
+
+@dataclass
+class OnnxSegmenter:
+    """The ``onnx`` backend: input (1,3,h,w) float32 RGB in [0,1]; output (1,1,h,w) probabilities or logits,
+    or (1,2,h,w) two-class scores (softmax taken)."""
+
+    session: object
+    threshold: float
+
+    @classmethod
+    def load(cls, path, threshold: float) -> OnnxSegmenter:
+        import onnxruntime
+
+        return cls(onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"]), threshold)
+
+    def segment(self, rgb: np.ndarray, distance: np.ndarray, start: int) -> np.ndarray:
+        name = self.session.get_inputs()[0].name
+        out = np.zeros(rgb.shape[:3], bool)
+        for i in range(len(rgb)):
+            x = (rgb[i].astype(np.float32) / 255.0).transpose(2, 0, 1)[None]
+            y = np.asarray(self.session.run(None, {name: x})[0])[0]
+            if y.shape[0] == 2:
+                e = np.exp(y - y.max(axis=0))
+                prob = e[1] / e.sum(axis=0)
+            else:
+                prob = y[0]
+                if prob.min() < 0 or prob.max() > 1:  # logits
+                    prob = 1 / (1 + np.exp(-prob))
+            out[i] = prob > self.threshold
+        return out
+
+
+def arm_learning_mask(occluder: np.ndarray, distance: np.ndarray, min_area: int) -> np.ndarray:
+    """The arm right after its entry: near-border components of "in front of the known scene" pixels.
+
+    Pixels without depth join the components (the LiDAR loses dark sleeves, which would otherwise cut the hand
+    off from the border) and are counted as arm when they lie in a component with at least ``min_area``
+    in-front pixels.
+
+    Args:
+        occluder: (h,w) bool, from :func:`pickscan_tasks.moving.occluders`.
+        distance: (h,w) moving distance, NaN without depth.
+    """
+    no_depth = ~np.isfinite(distance)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((occluder | no_depth).astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros(occluder.shape, bool)
+    h, w = occluder.shape
+    support = np.bincount(labels[occluder], minlength=n)
+    keep = _near_border(stats, h, w) & (support >= min_area)
+    keep[0] = False
+    return keep[labels]
+
+
+def learn_colour_model(
+    rgb_learn: np.ndarray,
+    arm_learn: np.ndarray,
+    rgb_scene: np.ndarray,
+    bins: int,
+    max_pixels: int = 400_000,
+    seed: int = 0,
+) -> ColourModel:
+    """Learn the colour model from frames whose arm pixels are known.
+
+    Args:
+        rgb_learn: (n,h,w,3) frames right after the arm's entry.
+        arm_learn: (n,h,w) bool: their border-connected in-front-of-the-scene pixels (the arm).
+        rgb_scene: (m,h,w,3) static-phase frames (the scene, objects included).
+        bins: levels per chroma channel.
+        max_pixels: random subsample size per class (seeded).
+    """
+    rng = np.random.default_rng(seed)
+    arm_px = rgb_learn[arm_learn]
+    scene_px = np.concatenate([rgb_scene.reshape(-1, 3), rgb_learn[~arm_learn]])
+    if len(arm_px) > max_pixels:
+        arm_px = arm_px[rng.choice(len(arm_px), max_pixels, replace=False)]
+    if len(scene_px) > max_pixels:
+        scene_px = scene_px[rng.choice(len(scene_px), max_pixels, replace=False)]
+    return ColourModel.learn(arm_px, scene_px, bins)
+
+
+@dataclass
+class GroundTruthSegmenter:
+    """The ``gt`` backend: the arm (instance 255) of a synthetic scan's ``gt.zarr``."""
+
+    instance: object  # lazy (T,h,w) uint8 array
+
+    def segment(self, rgb: np.ndarray, distance: np.ndarray, start: int) -> np.ndarray:
+        return np.asarray(self.instance[start : start + len(rgb)]) == GroundTruth.ARM_ID
+
+
+@dataclass
+class NoArm:
+    """No arm in any frame (a capture whose static phase never ends)."""
+
+    def segment(self, rgb: np.ndarray, distance: np.ndarray, start: int) -> np.ndarray:
+        return np.zeros(distance.shape, bool)
+
+
+def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: float, depth_trunc: float) -> ArmSegmenter:
+    """Build the configured backend for this store (learning the appearance model when that is the backend)."""
+    if params.backend == "onnx":
+        if params.onnx_model is None:
+            raise ScanInputError("arm.onnx_model", "the onnx backend needs a model file (--set arm.onnx_model=PATH)")
+        return OnnxSegmenter.load(params.onnx_model, params.onnx_threshold)
+    if params.backend == "gt":
+        path = params.gt_path or Path(store.input.attrs["source"]).parent / "gt.zarr"
+        return GroundTruthSegmenter(GroundTruth.open(path).instance)
+    T = store.num_frames
+    if static_end >= T:
+        return NoArm()
+    learn = range(static_end, min(T, static_end + max(1, int(round(params.learn_s * store.fps)))))
+    grid = load_grid(store)
+    poses = np.asarray(store.root["poses"]["refined"][...])
+    h, w = store.frame_size
+    min_area = int(round(params.min_area_fraction * h * w))
+    depth, distance, rgb = store.input["depth"], store.root["moving"]["distance"], store.input["rgb"]
+    masks = []
+    for f in learn:
+        points = world_points(depth[f], store.K, poses[f], depth_trunc)
+        masks.append(arm_learning_mask(occluders(points, poses[f][:3, 3], grid, rho), np.asarray(distance[f], np.float32), min_area))
+    scene_frames = np.unique(np.linspace(0, max(0, static_end - 1), num=min(static_end, 20)).astype(int))
+    model = learn_colour_model(rgb[learn.start : learn.stop], np.stack(masks), rgb.get_orthogonal_selection((scene_frames,)), params.color_bins)
+    return AppearanceSegmenter(model, static_end, rho, params)
+
+
+@task(name="arm-segmentation", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
+def arm_task(moving_ref: StoreRef, static_ref: StoreRef, params: ArmParams, rho: float, depth_trunc: float, fingerprint: str) -> StoreRef:
+    """``arm/mask`` (T,h,w) bool from the configured backend."""
+    with writing_step(moving_ref.store, "arm", params.model_dump(mode="json"), fingerprint) as (store, group, attrs):
+        static_end = int(store.root["static"].attrs["static_end_frame"])
+        segmenter = make_segmenter(store, params, static_end, rho, depth_trunc)
+        out = store.create_frame_array(group, "mask", "bool", store.frame_size, fill_value=False)
+        rgb, distance = store.input["rgb"], store.root["moving"]["distance"]
+        area = np.zeros(store.num_frames)
+        with frame_progress("arm segmentation", store.num_frames) as advance:
+            for a, b in frame_chunks(store):
+                masks = segmenter.segment(rgb[a:b], distance[a:b], a)
+                out[a:b] = masks
+                area[a:b] = masks.mean(axis=(1, 2))
+                advance(b - a)
+        if isinstance(segmenter, AppearanceSegmenter):
+            group.create_array("colour_log_odds", data=segmenter.model.log_odds)
+        attrs.update(backend=params.backend, frames_with_arm=int((area > 0).sum()))
+    return StoreRef(store=moving_ref.store, group="arm", fingerprint=fingerprint)

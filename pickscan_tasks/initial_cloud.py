@@ -1,0 +1,214 @@
+"""Step 5: the initial (static-phase) point cloud, and the distance structure queried for every pixel.
+
+The cloud is the voxel-centroid cloud of the static-phase frames (one point per voxel seen by at least
+``min_views`` frames). Its distance structure is a dense grid over the cloud's bounding box (plus a margin)
+that stores, per cell, the index of the cloud point nearest to the cell (a Euclidean feature transform,
+built once); a query looks at the stored points of its cell and the six face neighbours, so it costs a
+handful of array gathers and no tree search.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from prefect import task
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
+from pickscan_tasks.config import InitialCloudParams
+from storage.errors import ScanInputError
+from storage.geometry import backproject_depth
+from storage.store import ScanStore
+
+_KEY_BITS = 21
+_KEY_OFFSET = 1 << (_KEY_BITS - 1)
+_FACE_OFFSETS = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.int64)
+
+
+def world_points(depth: np.ndarray, K: np.ndarray, pose: np.ndarray, depth_trunc: float) -> np.ndarray:
+    """Back-project one depth image to world points, NaN where there is no depth or depth > ``depth_trunc``.
+
+    Args:
+        depth: (h,w) metres, NaN where missing.
+        K: (3,3) intrinsics.
+        pose: (4,4) camera-to-world (OpenCV axes).
+        depth_trunc: metres.
+
+    Returns:
+        (h,w,3) float32 world points.
+    """
+    d = np.where(depth <= depth_trunc, depth, np.nan).astype(np.float32)
+    cam = backproject_depth(d, K)
+    R = pose[:3, :3].astype(np.float32)
+    t = pose[:3, 3].astype(np.float32)
+    return cam @ R.T + t
+
+
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(N,3) metres -> (N,) int64 keys of the voxels (cells of size ``voxel`` aligned at the origin) holding them."""
+    ijk = np.floor(points / voxel).astype(np.int64) + _KEY_OFFSET
+    if (ijk < 0).any() or (ijk >= (1 << _KEY_BITS)).any():
+        raise ValueError("points lie too far from the origin for the voxel key range")
+    return (ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2]
+
+
+class VoxelAccumulator:
+    """Streaming voxel fusion: per voxel, the sum and number of its points and the number of frames that saw it.
+
+    Frames are buffered and merged a batch at a time, because a merge sorts the whole accumulator.
+    """
+
+    def __init__(self, voxel: float, batch_frames: int = 32) -> None:
+        self.voxel = float(voxel)
+        self.batch_frames = batch_frames
+        self._keys = np.zeros(0, np.int64)
+        self._stats = np.zeros((0, 5), np.float64)  # sum x, sum y, sum z, point count, frames that saw it
+        self._pending: list[np.ndarray] = []
+
+    def add_frame(self, points: np.ndarray) -> None:
+        """Add one frame's points, (N,3) or (h,w,3) with NaN for pixels without a point."""
+        pts = np.asarray(points, np.float32).reshape(-1, 3)
+        self._pending.append(pts[np.isfinite(pts).all(axis=1)])
+        if len(self._pending) >= self.batch_frames:
+            self._merge()
+
+    def _merge(self) -> None:
+        keys, stats = [self._keys], [self._stats]
+        for pts in self._pending:
+            if len(pts) == 0:
+                continue
+            uk, inv = np.unique(voxel_keys(pts, self.voxel), return_inverse=True)
+            frame_stats = np.empty((len(uk), 5))
+            for d in range(3):
+                frame_stats[:, d] = np.bincount(inv, weights=pts[:, d], minlength=len(uk))
+            frame_stats[:, 3] = np.bincount(inv, minlength=len(uk))
+            frame_stats[:, 4] = 1.0  # a frame counts once per voxel it sees
+            keys.append(uk)
+            stats.append(frame_stats)
+        self._pending = []
+        all_keys = np.concatenate(keys)
+        all_stats = np.concatenate(stats)
+        uk, inv = np.unique(all_keys, return_inverse=True)
+        self._stats = np.stack([np.bincount(inv, weights=all_stats[:, c], minlength=len(uk)) for c in range(5)], axis=1)
+        self._keys = uk
+
+    def cloud(self, min_views: int) -> np.ndarray:
+        """(M,3) float32 centroids of the voxels seen in at least ``min_views`` frames."""
+        self._merge()
+        keep = self._stats[:, 4] >= min_views
+        return (self._stats[keep, :3] / self._stats[keep, 3:4]).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class DistanceGrid:
+    """Distance to a point cloud, sampled on a grid and interpolated trilinearly.
+
+    Cell centres sit at ``origin + cell * (i, j, k)``. Within ``band`` metres of the cloud the stored values
+    are exact distances from the cell centres to the nearest cloud point; beyond, they come from a Euclidean
+    distance transform of the occupied cells (within a cell of the truth). Because distance is 1-Lipschitz,
+    the interpolated value is within half a cell diagonal of the true distance, and much closer away from
+    the surface itself.
+
+    Attributes:
+        values: (X,Y,Z) float32 distances in metres at the cell centres.
+        origin: (3,) float64 world position of the centre of cell (0,0,0).
+        cell: cell size in metres.
+        num_points: size of the cloud the grid was built from.
+    """
+
+    values: np.ndarray
+    origin: np.ndarray
+    cell: float
+    num_points: int
+
+    @classmethod
+    def build(cls, points: np.ndarray, voxel: float, margin: float, max_cells: int, band: float = 0.05) -> DistanceGrid:
+        """Grid over the points' bounding box plus ``margin``, cells of ``voxel`` metres, coarsened by factors of
+        2^(1/3) until it has at most ``max_cells`` cells."""
+        points = np.ascontiguousarray(points, np.float32)
+        if len(points) == 0:
+            raise ValueError("cannot build a distance grid of an empty cloud")
+        lo = points.min(axis=0).astype(np.float64) - margin
+        hi = points.max(axis=0).astype(np.float64) + margin
+        cell = float(voxel)
+        while True:
+            shape = np.ceil((hi - lo) / cell).astype(np.int64) + 1
+            if int(np.prod(shape)) <= max_cells:
+                break
+            cell *= 2 ** (1 / 3)
+        ijk = np.rint((points - lo) / cell).astype(np.int64)
+        occupied = np.zeros(tuple(shape), bool)
+        occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+        values = ndimage.distance_transform_edt(~occupied, sampling=cell).astype(np.float32)
+        near = np.flatnonzero(values.reshape(-1) <= band + cell)
+        centres = np.stack(np.unravel_index(near, values.shape), axis=1) * cell + lo
+        exact, _ = cKDTree(points).query(centres, workers=-1)
+        values.reshape(-1)[near] = exact
+        return cls(values=values, origin=lo, cell=cell, num_points=len(points))
+
+    def distance(self, query: np.ndarray) -> np.ndarray:
+        """Distance in metres from each query point (..., 3) to the cloud, float32 (...); NaN for NaN queries.
+
+        Queries outside the grid get the interpolated value at the nearest grid point plus their distance to
+        it, an upper bound of the true distance (they are at least ``margin`` from the cloud anyway).
+        """
+        q = np.asarray(query, np.float32)
+        shape = q.shape[:-1]
+        q = q.reshape(-1, 3)
+        out = np.full(len(q), np.nan, np.float32)
+        ok = np.isfinite(q).all(axis=1)
+        if not ok.any():
+            return out.reshape(shape)
+        dims = np.array(self.values.shape, np.float32)
+        g = (q[ok] - self.origin.astype(np.float32)) / np.float32(self.cell)  # in cell units
+        clamped = np.clip(g, 0, dims - 1)
+        outside = np.sqrt(((g - clamped) ** 2).sum(axis=1)) * np.float32(self.cell)
+        norm = 2 * clamped / (dims - 1) - 1  # grid_sample wants [-1, 1] with align_corners
+        grid = torch.from_numpy(np.ascontiguousarray(norm[:, ::-1])).view(1, 1, 1, -1, 3)  # (x, y, z) -> (W, H, D)
+        volume = torch.from_numpy(self.values)[None, None]
+        sampled = torch.nn.functional.grid_sample(volume, grid, mode="bilinear", padding_mode="border", align_corners=True)
+        out[ok] = sampled.view(-1).numpy() + outside
+        return out.reshape(shape)
+
+
+def fuse_static_cloud(read_depth, poses: np.ndarray, K: np.ndarray, stop: int, fps: float, params: InitialCloudParams, confidence=None) -> np.ndarray:
+    """Fuse frames [0, stop) at the configured rate into the initial cloud, (N,3) float32 world points.
+
+    Args:
+        read_depth: ``read_depth(i)`` -> (h,w) depth of frame i.
+        confidence: optional ``confidence(i)`` -> (h,w) uint8; pixels below ``min_confidence`` are skipped.
+    """
+    acc = VoxelAccumulator(params.voxel_m)
+    for f in range(0, stop, params.frame_stride(fps)):
+        depth = read_depth(f)
+        if confidence is not None:
+            depth = np.where(confidence(f) >= params.min_confidence, depth, np.nan)
+        acc.add_frame(world_points(depth, K, poses[f], params.depth_trunc_m))
+    return acc.cloud(params.min_views)
+
+
+def load_grid(store: ScanStore) -> DistanceGrid:
+    """The distance grid saved by :func:`initial_cloud_task`."""
+    g = store.root["initial_cloud"]
+    return DistanceGrid(values=np.asarray(g["grid"][...], np.float32), origin=np.asarray(g.attrs["grid_origin"]), cell=float(g.attrs["grid_cell"]), num_points=int(g["points"].shape[0]))
+
+
+@task(name="initial-cloud", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
+def initial_cloud_task(static: StoreRef, params: InitialCloudParams, guard_s: float, fingerprint: str) -> StoreRef:
+    """Fuse the static phase into ``initial_cloud/points`` and save its distance grid ``initial_cloud/grid``."""
+    with writing_step(static.store, "initial_cloud", params.model_dump(mode="json"), fingerprint) as (store, group, attrs):
+        end = int(store.root["static"].attrs["static_end_frame"])
+        stop = max(1, end - int(round(guard_s * store.fps)))
+        depth = store.input["depth"]
+        conf = store.input["confidence"] if "confidence" in store.input else None
+        points = fuse_static_cloud(lambda i: depth[i], store.poses, store.K, stop, store.fps, params, (lambda i: conf[i]) if conf is not None else None)
+        if len(points) == 0:
+            raise ScanInputError(store.path, "the static phase has no depth to build the initial cloud from", 0)
+        grid = DistanceGrid.build(points, params.voxel_m, params.grid_margin_m, params.max_grid_cells)
+        group.create_array("points", data=points)
+        group.create_array("grid", data=grid.values.astype(np.float16), chunks=(min(64, grid.values.shape[0]), *grid.values.shape[1:]))
+        attrs.update(grid_origin=grid.origin.tolist(), grid_cell=grid.cell, fused_frames=stop, num_points=len(points))
+    return StoreRef(store=static.store, group="initial_cloud", fingerprint=fingerprint)

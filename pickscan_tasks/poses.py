@@ -1,0 +1,154 @@
+"""Step 4: camera pose refinement of the device (VIO) poses against the initial scene.
+
+One frame per ``keyframe_interval_s`` is aligned to the initial cloud by robust point-to-plane ICP (Gauss-Newton with a
+Huber weight, correspondences from a KD-tree built once); the correction ``T_refined @ T_vio^-1`` of the
+frames in between is interpolated (slerp and linear), because VIO drift is slow. Moving pixels (the arm, a
+held object) are outliers that the correspondence gate and the robust weight keep out.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from prefect import task
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation, Slerp
+
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
+from pickscan_tasks.config import PoseParams
+from storage.errors import ScanInputError
+
+#: Huber threshold of the point-to-plane residual, metres (about twice the depth noise at arm's length).
+HUBER_M = 0.005
+
+
+def estimate_normals(points: np.ndarray, k: int = 12) -> np.ndarray:
+    """(N,3) points -> (N,3) unit normals from the smallest principal axis of each point's k neighbours."""
+    tree = cKDTree(points)
+    _, idx = tree.query(points, k=k, workers=-1)
+    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", nb, nb)
+    _, vecs = np.linalg.eigh(cov)
+    return vecs[:, :, 0].astype(np.float32)
+
+
+def _skew_cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.cross(a, b)
+
+
+def icp_point_to_plane(
+    source: np.ndarray,
+    target_tree: cKDTree,
+    target_points: np.ndarray,
+    target_normals: np.ndarray,
+    init: np.ndarray,
+    params: PoseParams,
+) -> tuple[np.ndarray, float]:
+    """Align camera-frame points ``source`` (N,3) to the target cloud, starting from camera-to-world ``init``.
+
+    Returns:
+        (refined camera-to-world (4,4), fraction of source points with a correspondence at the end).
+    """
+    T = init.copy()
+    inlier_fraction = 0.0
+    for _ in range(params.iterations):
+        p = source @ T[:3, :3].T + T[:3, 3]
+        dist, idx = target_tree.query(p, distance_upper_bound=params.max_correspondence_m, workers=-1)
+        ok = np.isfinite(dist)
+        inlier_fraction = float(ok.mean()) if len(ok) else 0.0
+        if ok.sum() < 30:
+            break
+        p, q, n = p[ok], target_points[idx[ok]], target_normals[idx[ok]]
+        r = ((p - q) * n).sum(axis=1)
+        w = np.where(np.abs(r) <= HUBER_M, 1.0, HUBER_M / np.maximum(np.abs(r), 1e-12))
+        J = np.concatenate([_skew_cross(p, n), n], axis=1)  # d r / d (omega, t) for a left perturbation
+        A = (J * w[:, None]).T @ J
+        b = -(J * w[:, None]).T @ r
+        try:
+            x = np.linalg.solve(A + 1e-9 * np.eye(6), b)
+        except np.linalg.LinAlgError:
+            break
+        dT = np.eye(4)
+        dT[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
+        dT[:3, 3] = x[3:]
+        T = dT @ T
+        if np.linalg.norm(x[:3]) < 1e-5 and np.linalg.norm(x[3:]) < 1e-5:
+            break
+    return T, inlier_fraction
+
+
+def interpolate_corrections(frames: np.ndarray, corrections: np.ndarray, num_frames: int) -> np.ndarray:
+    """Corrections at keyframes -> (T,4,4) corrections for every frame (slerp + linear, held at the ends).
+
+    Args:
+        frames: (M,) increasing keyframe indices.
+        corrections: (M,4,4) world-frame corrections (refined = correction @ vio).
+    """
+    out = np.tile(np.eye(4), (num_frames, 1, 1))
+    if len(frames) == 0:
+        return out
+    if len(frames) == 1:
+        out[:] = corrections[0]
+        return out
+    t = np.clip(np.arange(num_frames), frames[0], frames[-1])
+    out[:, :3, :3] = Slerp(frames, Rotation.from_matrix(corrections[:, :3, :3]))(t).as_matrix()
+    for d in range(3):
+        out[:, d, 3] = np.interp(t, frames, corrections[:, d, 3])
+    return out
+
+
+def refine_poses(read_depth, vio: np.ndarray, K: np.ndarray, cloud: np.ndarray, fps: float, params: PoseParams, depth_trunc: float, seed: int = 0) -> tuple[np.ndarray, dict]:
+    """Refined (T,4,4) camera-to-world poses and a summary (keyframes, inlier fraction, correction sizes).
+
+    Args:
+        read_depth: ``read_depth(i)`` -> (h,w) depth of frame i.
+        vio: (T,4,4) device poses.
+        cloud: (N,3) initial cloud.
+    """
+    T = len(vio)
+    if not params.refine or T == 0:
+        return vio.copy(), {"refined": False}
+    rng = np.random.default_rng(seed)
+    normals = estimate_normals(cloud)
+    tree = cKDTree(cloud)
+    stride = max(1, int(round(params.keyframe_interval_s * fps)))
+    keyframes = np.unique(np.r_[np.arange(0, T, stride), T - 1])
+    corrections, inliers, used = [], [], []
+    for f in keyframes:
+        depth = np.asarray(read_depth(int(f)), np.float32)
+        v, u = np.nonzero(np.isfinite(depth) & (depth <= depth_trunc))
+        if len(v) < 100:
+            continue
+        pick = rng.choice(len(v), min(params.sample_points, len(v)), replace=False)
+        z = depth[v[pick], u[pick]]
+        src = np.stack([(u[pick] - K[0, 2]) / K[0, 0] * z, (v[pick] - K[1, 2]) / K[1, 1] * z, z], axis=1)
+        refined, inlier = icp_point_to_plane(src, tree, cloud, normals, vio[f], params)
+        if inlier < 0.3:  # too little of the frame is the known scene: keep the device pose here
+            continue
+        corrections.append(refined @ np.linalg.inv(vio[f]))
+        inliers.append(inlier)
+        used.append(int(f))
+    correction = interpolate_corrections(np.asarray(used, float), np.asarray(corrections).reshape(-1, 4, 4), T)
+    refined = correction @ vio
+    shift = np.linalg.norm(refined[:, :3, 3] - vio[:, :3, 3], axis=1)
+    summary = {
+        "refined": True,
+        "keyframes": len(used),
+        "keyframes_rejected": int(len(keyframes) - len(used)),
+        "mean_inlier_fraction": round(float(np.mean(inliers)), 4) if inliers else None,
+        "median_correction_m": round(float(np.median(shift)), 5),
+    }
+    return refined, summary
+
+
+@task(name="refine-poses", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
+def refine_poses_task(cloud_ref: StoreRef, params: PoseParams, depth_trunc: float, fingerprint: str) -> StoreRef:
+    """``poses/refined`` (T,4,4) camera-to-world from the device poses and the initial cloud."""
+    with writing_step(cloud_ref.store, "poses", params.model_dump(mode="json"), fingerprint) as (store, group, attrs):
+        if not store.input.attrs.get("has_poses"):
+            raise ScanInputError(store.path, "the capture has no camera poses; estimating them by RGB-D odometry is not implemented yet", 0)
+        depth = store.input["depth"]
+        cloud = np.asarray(store.root["initial_cloud"]["points"][...])
+        refined, summary = refine_poses(lambda i: depth[i], store.poses, store.K, cloud, store.fps, params, depth_trunc)
+        group.create_array("refined", data=refined)
+        attrs.update(summary)
+    return StoreRef(store=cloud_ref.store, group="poses", fingerprint=fingerprint)

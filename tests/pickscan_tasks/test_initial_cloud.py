@@ -1,0 +1,69 @@
+"""Initial cloud fusion and its distance grid, against hand-made geometry and a KD-tree."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from pickscan_tasks.initial_cloud import DistanceGrid, VoxelAccumulator, voxel_keys, world_points
+
+
+def test_world_points_pins_pixel_to_point():
+    K = np.array([[100.0, 0, 1.0], [0, 100.0, 1.0], [0, 0, 1]])
+    depth = np.array([[2.0, 2.0, 2.0], [2.0, 4.0, np.nan], [2.0, 2.0, 2.0]], np.float32)
+    pose = np.eye(4)
+    pose[:3, 3] = [10.0, 0.0, 0.0]
+    pts = world_points(depth, K, pose, depth_trunc=3.0)
+    np.testing.assert_allclose(pts[0, 0], [10.0 - 0.02, -0.02, 2.0], rtol=1e-6)  # (u,v)=(0,0): one pixel left/up
+    assert np.isnan(pts[1, 1]).all()  # 4 m is beyond the 3 m truncation
+    assert np.isnan(pts[1, 2]).all()  # no depth
+
+
+def test_voxel_keys_separate_neighbouring_voxels():
+    k = voxel_keys(np.array([[0.001, 0.001, 0.001], [0.009, 0.009, 0.009], [0.011, 0, 0], [-0.001, 0, 0]]), 0.01)
+    assert k[0] == k[1] and len(set(k.tolist())) == 3
+
+
+def test_accumulator_counts_views_per_frame_and_averages_points():
+    acc = VoxelAccumulator(voxel=0.1, batch_frames=2)
+    acc.add_frame(np.array([[0.01, 0.01, 0.01], [0.03, 0.01, 0.01], [0.5, 0.5, 0.5]]))  # two points, one voxel
+    acc.add_frame(np.array([[0.05, 0.05, 0.05], [np.nan, 0, 0]]))
+    acc.add_frame(np.array([[0.07, 0.01, 0.01]]))
+    cloud2 = acc.cloud(min_views=2)
+    np.testing.assert_allclose(cloud2, [[(0.01 + 0.03 + 0.05 + 0.07) / 4, 0.02, 0.02]], rtol=1e-6)
+    assert len(acc.cloud(min_views=1)) == 2 and len(acc.cloud(min_views=4)) == 0
+
+
+def test_distance_grid_matches_kdtree_on_planes():
+    rng = np.random.default_rng(0)
+    xs, zs = np.meshgrid(np.arange(0, 1.0, 0.01), np.arange(0, 0.8, 0.01))
+    table = np.stack([xs.ravel(), np.full(xs.size, 0.75), zs.ravel()], axis=1)
+    floor = np.stack([xs.ravel(), np.zeros(xs.size), zs.ravel()], axis=1)
+    cloud = (np.concatenate([table, floor]) + rng.normal(0, 0.002, (2 * xs.size, 3))).astype(np.float32)
+    grid = DistanceGrid.build(cloud, voxel=0.01, margin=0.15, max_cells=10_000_000)
+    q = np.concatenate([table[::7], table[::11]]) + rng.normal(0, 0.003, (len(table[::7]) + len(table[::11]), 3))
+    q[: len(table[::7]), 1] += rng.uniform(0.0, 0.12, len(table[::7]))  # lifted above the table, up to 12 cm
+    truth, _ = cKDTree(cloud).query(q)
+    got = grid.distance(q.astype(np.float32))
+    err = np.abs(got - truth)
+    assert err.max() < 0.5 * np.sqrt(3) * grid.cell + 1e-4  # the Lipschitz bound
+    band = (truth > 0.015) & (truth < 0.10)
+    assert np.abs(got - truth)[band].max() < 0.004  # away from the surface, a few mm at most
+    assert np.median(err) < 0.002
+
+
+def test_distance_grid_nan_and_outside_queries():
+    cloud = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]], np.float32)
+    grid = DistanceGrid.build(cloud, voxel=0.01, margin=0.05, max_cells=1_000_000)
+    d = grid.distance(np.array([[np.nan, 0, 0], [0.05, 0.0, 0.0], [2.0, 0.0, 0.0]], np.float32))
+    assert np.isnan(d[0])
+    assert d[1] == pytest.approx(0.05, abs=1e-3)
+    assert d[2] >= 1.9 - 1e-3 and d[2] < 1.9 + 0.06  # an upper bound, within the margin of the truth
+
+
+def test_distance_grid_coarsens_to_respect_the_cell_budget():
+    cloud = np.array([[0.0, 0.0, 0.0], [2.0, 2.0, 2.0]], np.float32)
+    grid = DistanceGrid.build(cloud, voxel=0.01, margin=0.0, max_cells=1_000_000)
+    assert grid.values.size <= 1_000_000 and grid.cell > 0.01
+    assert grid.distance(np.array([[1.0, 1.0, 1.0]], np.float32))[0] == pytest.approx(np.sqrt(3.0), abs=grid.cell)
