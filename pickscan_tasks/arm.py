@@ -108,6 +108,9 @@ def border_components(mask: np.ndarray, min_area: int) -> np.ndarray:
     return keep[labels]
 
 
+#: A further arm region must have at least this fraction of the largest one's area.
+SECOND_ARM_FRACTION = 0.3
+
 _CLOSE = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 _GROUP = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
 
@@ -133,8 +136,10 @@ def appearance_arm_mask(rgb: np.ndarray, distance: np.ndarray, model: ColourMode
     groups = border_components(cv2.dilate(candidate.astype(np.uint8), _GROUP).astype(bool), 0)
     n, labels = cv2.connectedComponents(groups.astype(np.uint8), connectivity=8)
     area = np.bincount(labels[candidate], minlength=n)
-    keep = area >= int(round(params.min_area_fraction * h * w))
-    keep[0] = False
+    area[0] = 0
+    # One person's arms: the largest region and any other of comparable size (a second hand), not stray
+    # arm-coloured patches, which would also mislead the fingertip band (the top rows of the mask).
+    keep = (area >= int(round(params.min_area_fraction * h * w))) & (area >= SECOND_ARM_FRACTION * area.max())
     arm = candidate & keep[labels]
     # A depth-less colour blob alone is not an arm: require real moving pixels in it.
     with np.errstate(invalid="ignore"):

@@ -134,11 +134,13 @@ def _tree(points: np.ndarray) -> cKDTree:
     return cKDTree(points, balanced_tree=False, compact_nodes=False)
 
 
-def choose_blob(labels: np.ndarray, count: int, points: np.ndarray, fingertips: np.ndarray) -> int:
-    """The blob nearest the fingertips: argmin over blobs of the mean fingertip-to-blob distance.
+def choose_blob(labels: np.ndarray, count: int, points: np.ndarray, fingertips: np.ndarray, max_distance: float = np.inf) -> int:
+    """The blob nearest the fingertips: argmin over blobs of the median fingertip-to-blob distance.
 
-    For blob b, ``d(b)`` = mean over the fingertip points (fingertip pixels with a 3D point) of the distance
-    to the nearest 3D point of blob b. A blob without any 3D point never wins. Without fingertip points the
+    For blob b, ``d(b)`` = median over the fingertip points (fingertip pixels with a 3D point) of the distance
+    to the nearest 3D point of blob b (the reference took the mean, which a few flying pixels at the hand's
+    edge, metres behind it, dominate). A blob without any 3D point never wins; nor does any blob when the
+    best ``d(b)`` exceeds ``max_distance``. Without fingertip points the
     blob with the most 3D points wins (the reference used pixel count; points are what later steps use).
     Ties go to the lowest label.
 
@@ -170,7 +172,7 @@ def choose_blob(labels: np.ndarray, count: int, points: np.ndarray, fingertips: 
     pts = np.take(pts, order, axis=0)
     bounds = np.concatenate(([0], np.cumsum(n_points[1:])))
     present = np.flatnonzero(n_points[1:])
-    # Exact pruning: the mean distance to a blob's axis-aligned bounding box is a lower bound of d(b). Blobs
+    # Exact pruning: the median distance to a blob's axis-aligned bounding box is a lower bound of d(b). Blobs
     # are visited by increasing bound, and one whose bound already exceeds the best d(b) is skipped, so the
     # usual frame (the held object touches the hand, the others are far) builds a single tree.
     coords = np.ascontiguousarray(pts.T)  # reduceat along a contiguous axis is ~10x faster
@@ -181,7 +183,7 @@ def choose_blob(labels: np.ndarray, count: int, points: np.ndarray, fingertips: 
     for a in range(3):  # per axis, so that the temporaries are (blobs, tips), not (blobs, tips, 3)
         gap = np.maximum(np.maximum(lo[:, None, a] - t[None, :, a], t[None, :, a] - hi[:, None, a]), 0.0)
         sq += gap * gap
-    lower = np.sqrt(sq).mean(axis=1)
+    lower = np.median(np.sqrt(sq), axis=1)
     mean_d = np.full(count, np.inf)
     best = np.inf
     for i in np.argsort(lower, kind="stable"):
@@ -191,13 +193,34 @@ def choose_blob(labels: np.ndarray, count: int, points: np.ndarray, fingertips: 
             break
         b = present[i]
         blob = pts[bounds[b] : bounds[b + 1]]
-        mean_d[b] = _tree(blob).query(tips, k=1)[0].mean()
+        mean_d[b] = np.median(_tree(blob).query(tips, k=1)[0])
         best = min(best, mean_d[b])
+    if best > max_distance:  # nothing near the fingertips: better no candidate than the wall behind the hand
+        return 0
     return int(np.argmin(mean_d)) + 1
 
 
+def depth_edges(points: np.ndarray, max_gap: float) -> np.ndarray:
+    """(h,w) bool: pixels whose point is more than ``max_gap`` metres from the point of a 4-neighbour.
+
+    Args:
+        points: (h,w,3) world points, NaN without depth (NaN neighbours do not make an edge).
+    """
+    h, w, _ = points.shape
+    edge = np.zeros((h, w), bool)
+    with np.errstate(invalid="ignore"):
+        gx = np.sqrt(((points[:, 1:] - points[:, :-1]) ** 2).sum(axis=2)) > max_gap
+        gy = np.sqrt(((points[1:] - points[:-1]) ** 2).sum(axis=2)) > max_gap
+    edge[:, 1:] |= gx
+    edge[:, :-1] |= gx
+    edge[1:] |= gy
+    edge[:-1] |= gy
+    return edge
+
+
 def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, params: CandidateParams) -> np.ndarray:
-    """The candidate object mask of one frame: moving minus the (dilated) arm, the blob nearest the fingertips.
+    """The candidate object mask of one frame: moving minus the (dilated) arm and depth edges, the blob nearest
+    the fingertips.
 
     Args:
         moving: (h, w) bool moving mask; pixels without depth are expected to be False already.
@@ -218,12 +241,12 @@ def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, para
     if r > 0 and arm.any():
         kernel = np.ones((2 * r + 1, 2 * r + 1), dtype=np.uint8)
         removed = cv2.dilate(arm.view(np.uint8), kernel).view(bool)
-    objects = moving & ~removed
+    objects = moving & ~removed & ~depth_edges(points, params.depth_edge_m)
     min_area = int(round(params.min_blob_fraction * h * w))
     labels, count = split_blobs(objects, min_area, params.connectivity)
     if count == 0:
         return np.zeros((h, w), dtype=bool)
-    chosen = choose_blob(labels, count, points, fingertip_mask(arm, params.fingertip_band))
+    chosen = choose_blob(labels, count, points, fingertip_mask(arm, params.fingertip_band), params.max_fingertip_distance_m)
     if chosen == 0:
         return np.zeros((h, w), dtype=bool)
     return labels == chosen

@@ -13,6 +13,18 @@ from pydantic import BaseModel, ConfigDict
 
 from storage.store import ScanStore
 
+def _code_fingerprint() -> str:
+    """Hash of every source file of the algorithm and storage packages. Prefect's TASK_SOURCE sees only a task
+    function's own text, not the helpers it calls; this makes any code change invalidate cached steps."""
+    from storage.fingerprint import fingerprint_paths
+
+    root = Path(__file__).resolve().parent.parent
+    files = sorted(p for pkg in ("pickscan_tasks", "storage") for p in (root / pkg).rglob("*.py"))
+    return fingerprint_paths(files)
+
+
+CODE_FINGERPRINT = _code_fingerprint()
+
 #: Keyed on the task's inputs and its source code, never on the run id, so that a second run with the
 #: same inputs is served from the cache. Inputs are small (paths, fingerprints, parameter objects).
 STEP_CACHE_POLICY = INPUTS + TASK_SOURCE
@@ -41,7 +53,7 @@ def step_fingerprint(step: str, *parts: object) -> str:
     def plain(p: object) -> object:
         return p.model_dump(mode="json") if isinstance(p, BaseModel) else p
 
-    return fingerprint_record({"step": step, "parts": [plain(p) for p in parts]})
+    return fingerprint_record({"step": step, "code": CODE_FINGERPRINT, "parts": [plain(p) for p in parts]})
 
 
 @contextmanager

@@ -62,10 +62,10 @@ class ArmParams(Section):
     learn_s: float = Field(1.5, gt=0)
     """Seconds after the arm's entry whose moving, border-connected pixels teach the arm's colours."""
 
-    color_bins: int = Field(16, ge=4, le=64)
+    color_bins: int = Field(32, ge=4, le=64)
     """Bins per channel of the colour histograms of arm and scene."""
 
-    log_odds: float = Field(0.0)
+    log_odds: float = Field(1.5)
     """A moving pixel is arm when log P(colour | arm) - log P(colour | not arm) exceeds this."""
 
     min_area_fraction: float = Field(200 / REFERENCE_IMAGE_AREA, ge=0, lt=1)
@@ -161,6 +161,13 @@ class CandidateParams(Section):
 
     arm_dilation_px: int = Field(1, ge=0)
     """The arm mask is dilated by this many pixels before it is removed (its edge pixels are mixed)."""
+
+    max_fingertip_distance_m: float = Field(0.10, gt=0)
+    """The chosen blob's mean distance to the fingertips must be at most this; otherwise the frame has no candidate."""
+
+    depth_edge_m: float = Field(0.03, gt=0)
+    """Neighbouring pixels whose 3D points are farther apart than this are not connected: a held object and the
+    wall behind it are one region in the image but not in space (and flying pixels at edges are dropped)."""
 
 
 class InteractionParams(Section):

@@ -30,19 +30,20 @@ def moving_distance(depth: np.ndarray, poses: np.ndarray, K: np.ndarray, grid: D
     return out
 
 
-def occluders(points: np.ndarray, camera_centre: np.ndarray, grid: DistanceGrid, rho: float, behind: tuple[float, ...] = (0.03, 0.06, 0.10, 0.15, 0.25, 0.40)) -> np.ndarray:
+def occluders(points: np.ndarray, camera_centre: np.ndarray, grid: DistanceGrid, rho: float, max_behind: float = 0.4, max_steps: int = 12) -> np.ndarray:
     """Pixels whose point is off the known scene but in front of it: something new between camera and scene.
 
-    A pixel qualifies when its point is at least ``rho`` from the cloud and some point further along its
-    viewing ray (``behind`` metres beyond it) is within ``rho`` of the cloud. Surfaces that were simply never
-    seen (new parts of the room) have nothing known behind them and do not qualify; a hand over the table does.
+    A pixel qualifies when its point is at least ``rho`` from the cloud and its viewing ray, continued beyond
+    the point for up to ``max_behind`` metres, reaches the cloud (within ``rho``). The ray is sphere-traced:
+    each step advances by the distance to the cloud, which never jumps over a surface. Surfaces that were
+    simply never seen (new parts of the room) have nothing known behind them and do not qualify; a hand
+    over the table does.
 
     Args:
         points: (h,w,3) float32 world points, NaN where there is none.
         camera_centre: (3,) world position of the camera.
         grid: distance grid of the known scene.
         rho: metres.
-        behind: distances along the ray to test.
 
     Returns:
         (h,w) bool.
@@ -57,12 +58,18 @@ def occluders(points: np.ndarray, camera_centre: np.ndarray, grid: DistanceGrid,
     p = flat[far]
     ray = p - camera_centre.astype(np.float32)
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    travelled = d[far].copy()
     known = np.zeros(far.size, bool)
-    for s in behind:
-        todo = np.flatnonzero(~known)
-        if todo.size == 0:
+    active = np.arange(far.size)
+    for _ in range(max_steps):
+        active = active[travelled[active] <= max_behind]
+        if active.size == 0:
             break
-        known[todo] = grid.distance(p[todo] + np.float32(s) * ray[todo]) < rho
+        step = grid.distance(p[active] + travelled[active, None] * ray[active])
+        hit = step < rho
+        known[active[hit]] = True
+        active = active[~hit]
+        travelled[active] += step[~hit]
     result[far[known]] = True
     return result.reshape(h, w)
 

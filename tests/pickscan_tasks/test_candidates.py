@@ -161,7 +161,7 @@ def three_blob_frame():
     return labels, tips, pts
 
 
-def test_choose_blob_mean_distance_not_min_distance():
+def test_choose_blob_averages_over_tips_not_the_nearest_point():
     labels, tips, pts = three_blob_frame()
     pts[0, 0] = (-0.25, 0, 0)  # blob 1: tip0 0.25, tip1 1.25 -> mean 0.75 (nearest single point: 0.25)
     pts[0, 1] = (-0.5, 0, 0)
@@ -241,7 +241,7 @@ def test_choose_blob_matches_brute_force():
         for b in range(1, k + 1):
             blob = pts[labels == b]
             blob = blob[np.isfinite(blob).all(axis=1)]
-            means.append(cdist(tip_pts.astype(float), blob.astype(float)).min(axis=1).mean() if len(blob) else np.inf)
+            means.append(np.median(cdist(tip_pts.astype(float), blob.astype(float)).min(axis=1)) if len(blob) else np.inf)
         if k == 0 or not tip_pts.size or not np.isfinite(means).any():
             continue
         assert choose_blob(labels, k, pts, tips) == int(np.argmin(means)) + 1
@@ -357,3 +357,17 @@ def test_fingertip_signals_nan_on_empty_inputs_never_zero():
     assert math.isnan(both[0]) and math.isnan(both[1])
     no_depth = fingertip_signals(np.full((3, 4), NAN, np.float16), tips, cand, nan_points(3, 4))
     assert math.isnan(no_depth[0]) and math.isnan(no_depth[1])
+
+
+def test_choose_blob_is_robust_to_a_flying_fingertip_pixel_and_respects_max_distance():
+    # tips at x = 0, 0.01, 0.02 and one flying pixel 2 m behind; blob 1 at 0.05 from the real tips, blob 2 beside
+    # the flying pixel. The mean would pick blob 2 (0.05*3 + 2.0 vs ...); the median picks blob 1.
+    pts = np.full((1, 8, 3), np.nan, np.float32)
+    tips = np.zeros((1, 8), bool)
+    pts[0, 0:4] = [(0, 0, 0), (0.01, 0, 0), (0.02, 0, 0), (0, 0, 2.0)]
+    tips[0, 0:4] = True
+    labels = np.zeros((1, 8), np.int32)
+    pts[0, 5], labels[0, 5] = (0.01, 0.05, 0), 1
+    pts[0, 7], labels[0, 7] = (0.0, 0.0, 1.9), 2
+    assert choose_blob(labels, 2, pts, tips) == 1
+    assert choose_blob(labels, 2, pts, tips, max_distance=0.03) == 0  # its median distance is about 0.05
