@@ -18,6 +18,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 from prefect import task
+from scipy.spatial import cKDTree
 
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, frame_chunks, writing_step
 from pickscan_tasks.config import ArmParams
@@ -28,8 +29,8 @@ from storage.errors import ScanInputError
 from storage.ground_truth import GroundTruth
 from storage.store import ScanStore
 
-#: Laplace smoothing of the colour histograms (counts added to every bin).
-HISTOGRAM_PRIOR = 1.0
+#: Probability added to every bin of both colour histograms before their log ratio is taken.
+HISTOGRAM_PRIOR = 1e-5
 
 
 class ArmSegmenter(Protocol):
@@ -75,9 +76,11 @@ class ColourModel:
     def learn(cls, arm_rgb: np.ndarray, scene_rgb: np.ndarray, bins: int) -> ColourModel:
         """From (N,3) uint8 arm pixels and (M,3) uint8 scene pixels."""
         size = (bins // 2) * bins * bins
-        arm = np.bincount(colour_bins(arm_rgb, bins).ravel(), minlength=size) + HISTOGRAM_PRIOR
-        scene = np.bincount(colour_bins(scene_rgb, bins).ravel(), minlength=size) + HISTOGRAM_PRIOR
-        log_odds = np.log(arm / arm.sum()) - np.log(scene / scene.sum())
+        arm = np.bincount(colour_bins(arm_rgb, bins).ravel(), minlength=size).astype(np.float64)
+        scene = np.bincount(colour_bins(scene_rgb, bins).ravel(), minlength=size).astype(np.float64)
+        # Smoothing in probability, the same for both classes, so that a colour seen in neither (a held object's
+        # lit side, say) gets log-odds 0, "not arm" at any positive threshold, whatever the two sample counts.
+        log_odds = np.log(arm / max(arm.sum(), 1) + HISTOGRAM_PRIOR) - np.log(scene / max(scene.sum(), 1) + HISTOGRAM_PRIOR)
         return cls(log_odds=log_odds.astype(np.float32), bins=bins)
 
     def score(self, rgb: np.ndarray) -> np.ndarray:
@@ -107,6 +110,9 @@ def border_components(mask: np.ndarray, min_area: int) -> np.ndarray:
     keep[0] = False
     return keep[labels]
 
+
+#: Seconds between the two frames compared to tell the moving arm from static things the cloud missed.
+PERSISTENCE_S = 0.5
 
 #: A further arm region must have at least this fraction of the largest one's area.
 SECOND_ARM_FRACTION = 0.3
@@ -200,8 +206,8 @@ def arm_learning_mask(occluder: np.ndarray, distance: np.ndarray, min_area: int)
     """The arm right after its entry: near-border components of "in front of the known scene" pixels.
 
     Pixels without depth join the components (the LiDAR loses dark sleeves, which would otherwise cut the hand
-    off from the border) and are counted as arm when they lie in a component with at least ``min_area``
-    in-front pixels.
+    off from the border) but are not returned: a dark object next to the hand loses its depth too, and its
+    colours must not be learned as the arm's.
 
     Args:
         occluder: (h,w) bool, from :func:`pickscan_tasks.moving.occluders`.
@@ -215,7 +221,18 @@ def arm_learning_mask(occluder: np.ndarray, distance: np.ndarray, min_area: int)
     support = np.bincount(labels[occluder], minlength=n)
     keep = _near_border(stats, h, w) & (support >= min_area)
     keep[0] = False
-    return keep[labels]
+    return keep[labels] & occluder
+
+
+def near_points(points: np.ndarray, reference: np.ndarray, radius: float) -> np.ndarray:
+    """(h,w) bool: pixels whose point (h,w,3, NaN allowed) lies within ``radius`` of some (M,3) reference point."""
+    out = np.zeros(points.shape[:2], bool)
+    ok = np.isfinite(points).all(axis=2)
+    if len(reference) == 0 or not ok.any():
+        return out
+    d, _ = cKDTree(reference).query(points[ok], distance_upper_bound=radius)
+    out[ok] = np.isfinite(d)
+    return out
 
 
 def learn_colour_model(
@@ -281,10 +298,16 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
     h, w = store.frame_size
     min_area = int(round(params.min_area_fraction * h * w))
     depth, distance, rgb = store.input["depth"], store.root["moving"]["distance"], store.input["rgb"]
+    lag = max(1, int(round(PERSISTENCE_S * store.fps)))
     masks = []
     for f in learn:
         points = world_points(depth[f], store.K, poses[f], depth_trunc)
-        masks.append(arm_learning_mask(occluders(points, poses[f][:3, 3], grid, rho), np.asarray(distance[f], np.float32), min_area))
+        occluder = occluders(points, poses[f][:3, 3], grid, rho)
+        # Things in front of the known scene that were already there PERSISTENCE_S earlier are not the arm,
+        # which moves: they are objects the initial cloud missed (dark ones lose their LiDAR depth).
+        before = world_points(depth[max(0, f - lag)], store.K, poses[max(0, f - lag)], depth_trunc)
+        occluder &= ~near_points(points, before[occluders(before, poses[max(0, f - lag)][:3, 3], grid, rho)], rho)
+        masks.append(arm_learning_mask(occluder, np.asarray(distance[f], np.float32), min_area))
     scene_frames = np.unique(np.linspace(0, max(0, static_end - 1), num=min(static_end, 20)).astype(int))
     model = learn_colour_model(rgb[learn.start : learn.stop], np.stack(masks), rgb.get_orthogonal_selection((scene_frames,)), params.color_bins)
     return AppearanceSegmenter(model, static_end, rho, params)
