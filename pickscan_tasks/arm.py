@@ -111,8 +111,10 @@ def border_components(mask: np.ndarray, min_area: int) -> np.ndarray:
     return keep[labels]
 
 
-#: Seconds between the two frames compared to tell the moving arm from static things the cloud missed.
+#: Seconds between the frames compared to tell the moving arm from static things the cloud missed, and how
+#: many earlier frames (at multiples of it) are compared.
 PERSISTENCE_S = 0.5
+PERSISTENCE_FRAMES = 4
 
 #: A further arm region must have at least this fraction of the largest one's area.
 SECOND_ARM_FRACTION = 0.3
@@ -305,8 +307,12 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
         occluder = occluders(points, poses[f][:3, 3], grid, rho)
         # Things in front of the known scene that were already there PERSISTENCE_S earlier are not the arm,
         # which moves: they are objects the initial cloud missed (dark ones lose their LiDAR depth).
-        before = world_points(depth[max(0, f - lag)], store.K, poses[max(0, f - lag)], depth_trunc)
-        occluder &= ~near_points(points, before[occluders(before, poses[max(0, f - lag)][:3, 3], grid, rho)], rho)
+        # (several earlier frames, because a dark object's depth drops out at random from frame to frame)
+        earlier = []
+        for g in sorted({max(0, f - k * lag) for k in range(1, PERSISTENCE_FRAMES + 1)}):
+            before = world_points(depth[g], store.K, poses[g], depth_trunc)
+            earlier.append(before[occluders(before, poses[g][:3, 3], grid, rho)])
+        occluder &= ~near_points(points, np.concatenate(earlier), rho)
         masks.append(arm_learning_mask(occluder, np.asarray(distance[f], np.float32), min_area))
     scene_frames = np.unique(np.linspace(0, max(0, static_end - 1), num=min(static_end, 20)).astype(int))
     model = learn_colour_model(rgb[learn.start : learn.stop], np.stack(masks), rgb.get_orthogonal_selection((scene_frames,)), params.color_bins)
