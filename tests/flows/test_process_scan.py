@@ -1,0 +1,51 @@
+"""`pickscan run --until discovery` end to end on a tiny synthetic capture, against its ground truth."""
+
+from __future__ import annotations
+
+import json
+
+import yaml
+
+from pickscan_tasks.metrics import temporal_iou
+from storage.ground_truth import GroundTruth
+from storage.store import ScanStore
+from tests.flows.test_cli import run_cli
+
+
+def test_run_discovers_the_handled_object_and_caches_every_step(prefect_server, tiny_capture, tmp_path):
+    gt = GroundTruth.open(tiny_capture / "gt.zarr")
+    out = tmp_path / "run"
+    done = run_cli("run", tiny_capture / "scan.r3d", "--out", out, "--until", "discovery")
+    assert done.returncode == 0, done.stderr
+    discovery = json.loads((out / "discovery.json").read_text())
+    assert set(discovery) == {"fps", "static_end_frame", "interactions"} and discovery["fps"] == gt.fps
+    assert abs(discovery["static_end_frame"] - gt.static_end_frame) <= 3
+    (k, contact, release), = gt.interactions.tolist()  # tiny: one object handled once
+    found = discovery["interactions"]
+    assert len(found) == 1
+    assert temporal_iou((found[0]["start"], found[0]["end"]), (contact, release)) >= 0.5  # measured 0.78
+    assert found[0]["start"] <= found[0]["best_frame"] <= found[0]["end"]
+    store = ScanStore.open(out / "scan.zarr", mode="r")
+    for group, name, dtype in [("arm", "mask", "bool"), ("candidates", "mask", "bool"), ("moving", "distance", "float16")]:
+        arr = store.root[group][name]
+        assert arr.shape == (gt.num_frames, *store.frame_size) and str(arr.dtype) == dtype
+    assert store.root["poses"]["refined"].shape == (gt.num_frames, 4, 4)
+    assert yaml.safe_load((out / "params.yaml").read_text())["best_frame"]["iou_threshold"] == 0.75
+    first = json.loads((out / "timings.json").read_text())
+    assert not any(t.get("cached") for t in first.values())
+
+    again = run_cli("run", tiny_capture / "scan.r3d", "--out", out)
+    assert again.returncode == 0, again.stderr
+    second = json.loads((out / "timings.json").read_text())
+    steps = [k for k in second if k not in ("ingest", "total")]
+    assert all(second[k]["cached"] for k in steps) and len(steps) == 8
+
+    late = run_cli("run", tiny_capture / "scan.r3d", "--out", out, "--set", "best_frame.iou_threshold=0.6")
+    assert late.returncode == 0, late.stderr
+    third = json.loads((out / "timings.json").read_text())
+    assert [k for k in steps if not third[k]["cached"]] == ["best_frames"]  # only the step after the change
+
+
+def test_unknown_stage_is_a_one_line_error(tmp_path, small_r3d):
+    done = run_cli("run", small_r3d, "--out", tmp_path / "run", "--until", "reconstruction")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "not available yet" in done.stderr
