@@ -20,7 +20,7 @@ import numpy as np
 from prefect import task
 from scipy.spatial import cKDTree
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, frame_chunks, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, for_each_chunk, writing_step
 from pickscan_tasks.config import ArmParams
 from pickscan_tasks.initial_cloud import load_grid, world_points
 from pickscan_tasks.moving import occluders
@@ -115,6 +115,9 @@ def border_components(mask: np.ndarray, min_area: int) -> np.ndarray:
 #: many earlier frames (at multiples of it) are compared.
 PERSISTENCE_S = 0.5
 PERSISTENCE_FRAMES = 4
+
+#: Rate (frames per second) at which the learning window is sampled.
+LEARN_FPS = 10.0
 
 #: A further arm region must have at least this fraction of the largest one's area.
 SECOND_ARM_FRACTION = 0.3
@@ -294,28 +297,35 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
     T = store.num_frames
     if static_end >= T:
         return NoArm()
-    learn = range(static_end, min(T, static_end + max(1, int(round(params.learn_s * store.fps)))))
+    # Learning frames are sampled at about LEARN_FPS; the persistence references lie on the same grid, so
+    # each frame's "in front of the scene" points are computed once.
+    step = max(1, int(round(store.fps / LEARN_FPS)))
+    lag = step * max(1, int(round(PERSISTENCE_S * store.fps / step)))
+    learn = range(static_end, min(T, static_end + max(1, int(round(params.learn_s * store.fps)))), step)
     grid = load_grid(store)
     poses = np.asarray(store.root["poses"]["refined"][...])
     h, w = store.frame_size
     min_area = int(round(params.min_area_fraction * h * w))
     depth, distance, rgb = store.input["depth"], store.root["moving"]["distance"], store.input["rgb"]
-    lag = max(1, int(round(PERSISTENCE_S * store.fps)))
+    in_front: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def occluding(f: int) -> tuple[np.ndarray, np.ndarray]:
+        if f not in in_front:
+            points = world_points(depth[f], store.K, poses[f], depth_trunc)
+            in_front[f] = (points, occluders(points, poses[f][:3, 3], grid, rho))
+        return in_front[f]
+
     masks = []
     for f in learn:
-        points = world_points(depth[f], store.K, poses[f], depth_trunc)
-        occluder = occluders(points, poses[f][:3, 3], grid, rho)
+        points, occluder = occluding(f)
         # Things in front of the known scene that were already there PERSISTENCE_S earlier are not the arm,
-        # which moves: they are objects the initial cloud missed (dark ones lose their LiDAR depth).
-        # (several earlier frames, because a dark object's depth drops out at random from frame to frame)
-        earlier = []
-        for g in sorted({max(0, f - k * lag) for k in range(1, PERSISTENCE_FRAMES + 1)}):
-            before = world_points(depth[g], store.K, poses[g], depth_trunc)
-            earlier.append(before[occluders(before, poses[g][:3, 3], grid, rho)])
-        occluder &= ~near_points(points, np.concatenate(earlier), rho)
+        # which moves: they are objects the initial cloud missed (dark ones lose their LiDAR depth, at random
+        # from frame to frame, hence several earlier frames).
+        earlier = [occluding(g) for g in sorted({max(0, f - k * lag) for k in range(1, PERSISTENCE_FRAMES + 1)})]
+        occluder = occluder & ~near_points(points, np.concatenate([p[o] for p, o in earlier]), rho)
         masks.append(arm_learning_mask(occluder, np.asarray(distance[f], np.float32), min_area))
     scene_frames = np.unique(np.linspace(0, max(0, static_end - 1), num=min(static_end, 20)).astype(int))
-    model = learn_colour_model(rgb[learn.start : learn.stop], np.stack(masks), rgb.get_orthogonal_selection((scene_frames,)), params.color_bins)
+    model = learn_colour_model(rgb.get_orthogonal_selection((np.asarray(learn),)), np.stack(masks), rgb.get_orthogonal_selection((scene_frames,)), params.color_bins)
     return AppearanceSegmenter(model, static_end, rho, params)
 
 
@@ -329,11 +339,14 @@ def arm_task(moving_ref: StoreRef, static_ref: StoreRef, params: ArmParams, rho:
         rgb, distance = store.input["rgb"], store.root["moving"]["distance"]
         area = np.zeros(store.num_frames)
         with frame_progress("arm segmentation", store.num_frames) as advance:
-            for a, b in frame_chunks(store):
+
+            def work(a: int, b: int) -> None:
                 masks = segmenter.segment(rgb[a:b], distance[a:b], a)
                 out[a:b] = masks
                 area[a:b] = masks.mean(axis=(1, 2))
                 advance(b - a)
+
+            for_each_chunk(store, work, workers=1 if isinstance(segmenter, OnnxSegmenter) else None)
         if isinstance(segmenter, AppearanceSegmenter):
             group.create_array("colour_log_odds", data=segmenter.model.log_odds)
         attrs.update(backend=params.backend, frames_with_arm=int((area > 0).sum()))

@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 
 from prefect import task
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, frame_chunks, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, for_each_chunk, writing_step
 from pickscan_tasks.config import CandidateParams, MovingParams
 from pickscan_tasks.initial_cloud import world_points
 from pickscan_tasks.progress import frame_progress
@@ -297,7 +297,8 @@ def candidates_task(arm_ref: StoreRef, moving_ref: StoreRef, params: CandidatePa
         poses = np.asarray(store.root["poses"]["refined"][...])
         depth, distance, arm = store.input["depth"], store.root["moving"]["distance"], store.root["arm"]["mask"]
         with frame_progress("candidates", T) as advance:
-            for a, b in frame_chunks(store):
+
+            def work(a: int, b: int) -> None:
                 dist_chunk, arm_chunk, depth_chunk = np.asarray(distance[a:b]), np.asarray(arm[a:b]), depth[a:b]
                 out = np.zeros(dist_chunk.shape, bool)
                 for i in range(b - a):
@@ -311,6 +312,8 @@ def candidates_task(arm_ref: StoreRef, moving_ref: StoreRef, params: CandidatePa
                     d_static[a + i], d_object[a + i] = fingertip_signals(dist_chunk[i], tips, out[i], points)
                 masks[a:b] = out
                 advance(b - a)
+
+            for_each_chunk(store, work)
         group.create_array("d_static", data=d_static)
         group.create_array("d_object", data=d_object)
     return StoreRef(store=arm_ref.store, group="candidates", fingerprint=fingerprint)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -75,3 +76,18 @@ def frame_chunks(store: ScanStore, start: int = 0, stop: int | None = None) -> I
     for a, b in store.frame_ranges():
         if b > start and a < stop:
             yield max(a, start), min(b, stop)
+
+
+def for_each_chunk(store: ScanStore, work, start: int = 0, stop: int | None = None, workers: int | None = None) -> None:
+    """Call ``work(a, b)`` for every chunk-aligned frame range, on a thread per core.
+
+    Each call computes and writes its own chunk, so every zarr chunk keeps exactly one writer. Threads
+    suffice because the heavy parts (numpy on whole images, torch, OpenCV, KD-trees) release the GIL:
+    measured 1.5-1.7x on 2 cores for the per-frame steps.
+    """
+    from storage.capture import default_workers
+
+    ranges = list(frame_chunks(store, start, stop))
+    with ThreadPoolExecutor(workers or default_workers(), thread_name_prefix="chunk") as pool:
+        for future in [pool.submit(work, a, b) for a, b in ranges]:
+            future.result()

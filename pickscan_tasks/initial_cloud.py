@@ -10,6 +10,7 @@ handful of array gathers and no tree search.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import torch
@@ -20,7 +21,6 @@ from scipy.spatial import cKDTree
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
 from pickscan_tasks.config import InitialCloudParams
 from storage.errors import ScanInputError
-from storage.geometry import backproject_depth
 from storage.store import ScanStore
 
 _KEY_BITS = 21
@@ -28,23 +28,32 @@ _KEY_OFFSET = 1 << (_KEY_BITS - 1)
 _FACE_OFFSETS = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.int64)
 
 
+@lru_cache(maxsize=8)
+def _unit_rays(K_bytes: bytes, h: int, w: int) -> np.ndarray:
+    """(h*w, 3) float32 camera-frame rays with z = 1 for every pixel centre (u, v)."""
+    K = np.frombuffer(K_bytes, np.float64).reshape(3, 3)
+    u = (np.arange(w, dtype=np.float64) - K[0, 2]) / K[0, 0]
+    v = (np.arange(h, dtype=np.float64) - K[1, 2]) / K[1, 1]
+    rays = np.stack([np.broadcast_to(u[None, :], (h, w)), np.broadcast_to(v[:, None], (h, w)), np.ones((h, w))], axis=-1)
+    return np.ascontiguousarray(rays.reshape(-1, 3), np.float32)
+
+
 def world_points(depth: np.ndarray, K: np.ndarray, pose: np.ndarray, depth_trunc: float) -> np.ndarray:
     """Back-project one depth image to world points, NaN where there is no depth or depth > ``depth_trunc``.
 
     Args:
         depth: (h,w) metres, NaN where missing.
-        K: (3,3) intrinsics.
+        K: (3,3) intrinsics (zero skew).
         pose: (4,4) camera-to-world (OpenCV axes).
         depth_trunc: metres.
 
     Returns:
         (h,w,3) float32 world points.
     """
-    d = np.where(depth <= depth_trunc, depth, np.nan).astype(np.float32)
-    cam = backproject_depth(d, K)
-    R = pose[:3, :3].astype(np.float32)
-    t = pose[:3, 3].astype(np.float32)
-    return cam @ R.T + t
+    h, w = depth.shape
+    rays = _unit_rays(np.ascontiguousarray(K, np.float64).tobytes(), h, w) @ pose[:3, :3].T.astype(np.float32)
+    z = np.where(depth <= depth_trunc, depth, np.nan).astype(np.float32).reshape(-1, 1)
+    return (rays * z + pose[:3, 3].astype(np.float32)).reshape(h, w, 3)
 
 
 def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -155,13 +164,21 @@ class DistanceGrid:
         Queries outside the grid get the interpolated value at the nearest grid point plus their distance to
         it, an upper bound of the true distance (they are at least ``margin`` from the cloud anyway).
         """
-        q = np.asarray(query, np.float32)
+        q = torch.from_numpy(np.ascontiguousarray(query, np.float32))
         shape = q.shape[:-1]
         q = q.reshape(-1, 3)
-        out = np.full(len(q), np.nan, np.float32)
-        ok = np.isfinite(q).all(axis=1)
-        if not ok.any():
-            return out.reshape(shape)
+        ok = torch.isfinite(q).all(dim=1)
+        # In torch, which runs these element-wise passes on every core; NaN rows are parked at the origin
+        # and set back to NaN at the end.
+        dims = torch.tensor(self.values.shape, dtype=torch.float32)
+        g = (torch.where(ok[:, None], q, 0.0) - torch.from_numpy(self.origin.astype(np.float32))) / self.cell
+        clamped = torch.minimum(g.clamp(min=0.0), dims - 1)
+        outside = torch.linalg.vector_norm(g - clamped, dim=1) * self.cell
+        norm = (clamped * (2.0 / (dims - 1)) - 1.0).flip(1)  # grid_sample wants (x, y, z) = (W, H, D) in [-1, 1]
+        volume = torch.from_numpy(self.values)[None, None]
+        sampled = torch.nn.functional.grid_sample(volume, norm.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border", align_corners=True)
+        out = torch.where(ok, sampled.view(-1) + outside, torch.nan)
+        return out.reshape(shape).numpy()
         dims = np.array(self.values.shape, np.float32)
         g = (q[ok] - self.origin.astype(np.float32)) / np.float32(self.cell)  # in cell units
         clamped = np.clip(g, 0, dims - 1)

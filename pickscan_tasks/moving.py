@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from prefect import task
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, frame_chunks, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, for_each_chunk, writing_step
 from pickscan_tasks.config import MovingParams
 from pickscan_tasks.initial_cloud import DistanceGrid, load_grid, world_points
 from pickscan_tasks.progress import frame_progress
@@ -83,7 +83,10 @@ def moving_task(poses_ref: StoreRef, cloud_ref: StoreRef, params: MovingParams, 
         out = store.create_frame_array(group, "distance", "float16", store.frame_size, fill_value=np.nan)
         depth = store.input["depth"]
         with frame_progress("moving distance", store.num_frames) as advance:
-            for a, b in frame_chunks(store):
+
+            def work(a: int, b: int) -> None:
                 out[a:b] = moving_distance(depth[a:b], poses[a:b], store.K, grid, params.depth_trunc_m)
                 advance(b - a)
+
+            for_each_chunk(store, work)
     return StoreRef(store=poses_ref.store, group="moving", fingerprint=fingerprint)

@@ -6,8 +6,12 @@ its origin is the true camera position of frame 0 and its -z axis the horizontal
 Everything is first built in the room frame (:mod:`pickscan_tasks.synth.scene`) and then moved rigidly.
 
 The output folder is assembled beside ``DIR`` and moved into place only when complete, so an interrupted
-run never leaves a half-written ``DIR``. Same configuration and seed, same bytes (except the ZIP entry
-timestamps that the ``.r3d`` writer stamps; the entries' contents are identical).
+run never leaves a half-written ``DIR``. Same configuration and seed, same bytes, whatever the number of
+worker processes: every random draw of a frame comes from a generator seeded by ``(seed, frame)``.
+
+Frames are rendered in chunks of ``chunk_frames`` frames (the ``gt.zarr`` chunk) by worker processes
+(``spawn`` context, one ray-casting thread each); the parent process alone writes every output file, in
+frame order, so each zarr chunk and the ``.r3d`` archive have exactly one writer.
 
 Object meshes default to the YCB Object and Model Set (Calli et al. 2015, CC BY 4.0).
 """
@@ -18,8 +22,8 @@ import os
 import shutil
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from contextlib import closing
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -29,13 +33,14 @@ import yaml
 from pickscan_tasks.synth.arm import Script, plan_script
 from pickscan_tasks.synth.config import SceneConfig
 from pickscan_tasks.synth.render import ARM_ID, Renderer
-from pickscan_tasks.synth.scene import build_room, load_objects, place_objects
+from pickscan_tasks.synth.scene import SceneObject, Surface, build_room, load_objects, place_objects
+from pickscan_tasks.synth.r3d_frames import EncodedFrame, EncodedRecord3DWriter, encode_frame
 from pickscan_tasks.synth.sensor import RGBSensor, imu_samples, lidar_depth, vio_poses
+from pickscan_tasks.synth.workers import ordered_map
 from storage.geometry import invert_rigid, scale_intrinsics
 from storage.ground_truth import GroundTruthWriter
 from storage.imu import write_imu_csv
 from storage.mesh_io import write_glb
-from storage.record3d import Record3DWriter
 from storage.store import replace_directory
 
 LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
@@ -134,13 +139,24 @@ def _preview_frames(T: int, static_end: int, interactions: list[tuple[int, int]]
     return sorted(picks)[:PREVIEW_MOMENTS]
 
 
-def generate(cfg: SceneConfig, out: Path, progress: Callable[[int, int], None] | None = None) -> SynthResult:
+def default_workers() -> int:
+    """Worker processes used by default: one per available core, at most 8 (1 = render in this process)."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    return max(1, min(8, n))
+
+
+def generate(cfg: SceneConfig, out: Path, progress: Callable[[int, int], None] | None = None, workers: int | None = None) -> SynthResult:
     """Generate the capture of ``cfg`` into the folder ``out`` (replaced if it exists).
 
     Args:
         cfg: the scene.
         out: output folder.
         progress: called as ``progress(frames_done, total)`` after each chunk.
+        workers: rendering processes (default :func:`default_workers`; 1 renders in this process). The
+            output does not depend on it.
     """
     start_wall = time.perf_counter()
     out = Path(out).resolve()
@@ -150,7 +166,7 @@ def generate(cfg: SceneConfig, out: Path, progress: Callable[[int, int], None] |
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
-        result = _generate_into(cfg, tmp, progress)
+        result = _generate_into(cfg, tmp, progress, default_workers() if workers is None else max(1, int(workers)))
         replace_directory(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -160,9 +176,93 @@ def generate(cfg: SceneConfig, out: Path, progress: Callable[[int, int], None] |
     return result
 
 
-def _generate_into(cfg: SceneConfig, tmp: Path, progress) -> SynthResult:
+# ---------------------------------------------------------------------------------------------- frame rendering
+@dataclass
+class _RenderJob:
+    """Everything needed to render and sense any frame of one capture (sent once to each worker)."""
+
+    cfg: SceneConfig
+    K: np.ndarray
+    room: list[Surface]
+    objects: list[SceneObject]
+    script: Script
+    cams_room: np.ndarray
+    times: np.ndarray
+    bank_seed: np.random.SeedSequence
+    preview_idx: frozenset[int] = field(default_factory=frozenset)
+
+
+@dataclass
+class _Chunk:
+    """Rendered frames ``start .. start+n-1``: encoded ``.r3d`` entries, ground truth and preview tiles."""
+
+    start: int
+    frames: list[EncodedFrame]
+    depth_gt: np.ndarray  # (n,h,w) float32
+    instance: np.ndarray  # (n,h,w) uint8
+    arm_visible: np.ndarray  # (n,) bool
+    preview: list[tuple[int, float, np.ndarray, np.ndarray, np.ndarray]]
+
+
+class _FrameRenderer:
+    """Renders chunks of frames of one job (in a worker process or in the caller's)."""
+
+    def __init__(self, job: _RenderJob, threads: int) -> None:
+        cfg = job.cfg
+        self.job = job
+        self.renderer = Renderer(cfg, job.K, job.room, job.objects, threads=threads)
+        dw, dh = cfg.depth_size
+        self.rgb_sensor = RGBSensor((self.renderer.Wr, self.renderer.Hr), (dw, dh), tuple(cfg.rgb_size), cfg.render_scale, np.random.default_rng(job.bank_seed))
+
+    def chunk(self, c0: int, c1: int) -> _Chunk:
+        job, cfg, s = self.job, self.job.cfg, self.job.cfg.render_scale
+        script, times = job.script, job.times
+        n = c1 - c0
+        dw, dh = cfg.depth_size
+        Kn = len(job.objects)
+        obj_room = np.stack([script.object_poses(k, times[c0:c1]) for k in range(Kn)]) if Kn else np.zeros((0, n, 4, 4))
+        res = _Chunk(start=c0, frames=[], depth_gt=np.empty((n, dh, dw), np.float32), instance=np.empty((n, dh, dw), np.uint8), arm_visible=np.zeros(n, bool), preview=[])
+        for j in range(n):
+            f = c0 + j
+            t = times[f]
+            held_it = script.held(t)
+            held = held_it.k if held_it is not None else None
+            arm = script.arm(t, job.cams_room[f])
+            frame = self.renderer.render(job.cams_room[f], obj_room[:, j], held, arm)
+            z = frame.t[::s, ::s]
+            z = np.where(np.isfinite(z), z, np.nan).astype(np.float32)
+            inst = np.ascontiguousarray(frame.instance[::s, ::s])
+            res.depth_gt[j] = z
+            res.instance[j] = inst
+            res.arm_visible[j] = bool((inst == ARM_ID).any())
+            alb = frame.albedo[::s, ::s]
+            lum = alb[..., 0] * LUMA[0] + alb[..., 1] * LUMA[1] + alb[..., 2] * LUMA[2]
+            rng_f = _frame_rng(cfg.seed, 7, f)
+            depth, conf = lidar_depth(z, lum, frame.cos_incidence[::s, ::s], frame.shiny[::s, ::s], rng_f, cfg.depth_noise)
+            rgb = self.rgb_sensor(frame.radiance, rng_f)
+            res.frames.append(encode_frame(rgb, depth, conf, cfg.jpeg_quality))
+            if f in job.preview_idx:
+                res.preview.append((f, float(t), rgb, depth, inst))
+        return res
+
+
+def _worker_init(job: _RenderJob) -> _FrameRenderer:
+    cv2.setNumThreads(1)
+    return _FrameRenderer(job, threads=1)
+
+
+def _worker_chunk(state: _FrameRenderer, span: tuple[int, int]) -> _Chunk:
+    return state.chunk(*span)
+
+
+def _render_only(o: SceneObject) -> SceneObject:
+    """A copy of ``o`` without the full-size texture (only the exported mesh needs it), to send to workers."""
+    return replace(o, mesh=replace(o.mesh, texture=None))
+
+
+def _generate_into(cfg: SceneConfig, tmp: Path, progress, workers: int = 1) -> SynthResult:
     seeds = np.random.SeedSequence(cfg.seed).spawn(6)
-    rng_place, rng_room, rng_plan, rng_vio, rng_imu, rng_bank = (np.random.default_rng(s) for s in seeds)
+    rng_place, rng_room, rng_plan, rng_vio, rng_imu = (np.random.default_rng(s) for s in seeds[:5])
     objs = load_objects(cfg)
     place_objects(cfg, objs, rng_place)
     room = build_room(cfg, rng_room)
@@ -174,15 +274,12 @@ def _generate_into(cfg: SceneConfig, tmp: Path, progress) -> SynthResult:
     times = np.arange(T) / fps
     W, H = cfg.rgb_size
     dw, dh = cfg.depth_size
-    s = cfg.render_scale
     K_rgb = rgb_intrinsics(cfg.rgb_size)
     K = scale_intrinsics(K_rgb, dw / W, dh / H)
     cams_room = script.camera(times)
     world = room_to_world(cams_room[0])
     cams_world = world @ cams_room
     vio = vio_poses(cams_world, fps, rng_vio, cfg.vio_drift)
-    renderer = Renderer(cfg, K, room, objs)
-    rgb_sensor = RGBSensor((renderer.Wr, renderer.Hr), (dw, dh), (W, H), s, rng_bank)
     names = [o.name for o in objs]
     Kn = len(objs)
 
@@ -193,9 +290,11 @@ def _generate_into(cfg: SceneConfig, tmp: Path, progress) -> SynthResult:
         if c < T:
             inter_frames.append((it.k, c, min(r, T - 1)))
     static_guess = int(np.ceil(cfg.static_s * fps))
-    preview_idx = set(_preview_frames(T, min(static_guess + int(fps), T), [(c, r) for _, c, r in inter_frames]))
+    preview_idx = frozenset(_preview_frames(T, min(static_guess + int(fps), T), [(c, r) for _, c, r in inter_frames]))
     preview: list = []
-
+    job = _RenderJob(cfg=cfg, K=K, room=room, objects=[_render_only(o) for o in objs], script=script, cams_room=cams_room, times=times, bank_seed=seeds[5], preview_idx=preview_idx)
+    chunks = [(c0, min(c0 + cfg.chunk_frames, T)) for c0 in range(0, T, cfg.chunk_frames)]
+    workers = max(1, min(workers, len(chunks)))
     (tmp / "meshes").mkdir()
     for o in objs:
         write_glb(tmp / "meshes" / f"{o.name}.glb", o.mesh)
@@ -204,50 +303,26 @@ def _generate_into(cfg: SceneConfig, tmp: Path, progress) -> SynthResult:
 
     gt = GroundTruthWriter(tmp / "gt.zarr", num_frames=T, height=dh, width=dw, object_names=names, chunk_frames=cfg.chunk_frames, fps=fps, K=K, attrs={"rgb_K": K_rgb.tolist(), "rgb_size": list(cfg.rgb_size), "depth_size": list(cfg.depth_size), "seed": cfg.seed})
     arm_first = T
-    writer = Record3DWriter(tmp / "scan.r3d", K_rgb, (W, H), (dw, dh), fps, jpeg_quality=cfg.jpeg_quality)
-    pool = ThreadPoolExecutor(1, thread_name_prefix="r3d-write")
-    pending = []
-
-    def finish_frame(f, t, z, albedo, cos_inc, shiny, radiance, inst):
-        """Sensor models and the .r3d write of frame f, in order, overlapping the next frame's ray casting."""
-        rng_f = _frame_rng(cfg.seed, 7, f)
-        depth, conf = lidar_depth(z, albedo @ LUMA, cos_inc, shiny, rng_f, cfg.depth_noise)
-        rgb = rgb_sensor(radiance, rng_f)
-        if f in preview_idx:
-            preview.append((f, t, rgb, depth, inst))
-        writer.add_frame(rgb, depth, vio[f], t, conf)
-    try:
-        for c0 in range(0, T, cfg.chunk_frames):
-            c1 = min(c0 + cfg.chunk_frames, T)
-            n = c1 - c0
-            obj_room = np.stack([script.object_poses(k, times[c0:c1]) for k in range(Kn)]) if Kn else np.zeros((0, n, 4, 4))
-            depth_gt = np.empty((n, dh, dw), np.float32)
-            inst_gt = np.empty((n, dh, dw), np.uint8)
-            for j in range(n):
-                f = c0 + j
-                t = times[f]
-                held_it = script.held(t)
-                held = held_it.k if held_it is not None else None
-                arm = script.arm(t, cams_room[f])
-                frame = renderer.render(cams_room[f], obj_room[:, j], held, arm)
-                z = frame.t[::s, ::s]
-                z = np.where(np.isfinite(z), z, np.nan).astype(np.float32)
-                inst = frame.instance[::s, ::s]
-                depth_gt[j] = z
-                inst_gt[j] = inst
-                if arm_first == T and (inst == ARM_ID).any():
-                    arm_first = f
-                pending.append(pool.submit(finish_frame, f, float(t), z, frame.albedo[::s, ::s].copy(), frame.cos_incidence[::s, ::s].copy(), frame.shiny[::s, ::s].copy(), frame.radiance, inst))
-                while len(pending) > 3:
-                    pending.pop(0).result()
-            gt.write_frames(c0, depth=depth_gt, instance=inst_gt, camera_poses=cams_world[c0:c1], object_poses=world[None, None] @ obj_room)
+    if workers > 1:
+        rendered = ordered_map(_worker_init, job, _worker_chunk, chunks, workers)
+    else:
+        local = _FrameRenderer(job, threads=0)
+        rendered = (local.chunk(c0, c1) for c0, c1 in chunks)
+    with closing(rendered), EncodedRecord3DWriter(tmp / "scan.r3d", K_rgb, (W, H), (dw, dh), fps, jpeg_quality=cfg.jpeg_quality) as writer:
+        for res in rendered:
+            c0 = res.start
+            c1 = c0 + len(res.frames)
+            for j, enc in enumerate(res.frames):
+                writer.add_encoded_frame(enc, vio[c0 + j], float(times[c0 + j]))
+            seen = np.flatnonzero(res.arm_visible)
+            if arm_first == T and len(seen):
+                arm_first = c0 + int(seen[0])
+            preview += res.preview
+            obj_room = np.stack([script.object_poses(k, times[c0:c1]) for k in range(Kn)]) if Kn else np.zeros((0, c1 - c0, 4, 4))
+            gt.write_frames(c0, depth=res.depth_gt, instance=res.instance, camera_poses=cams_world[c0:c1], object_poses=world[None, None] @ obj_room)
+            del res
             if progress is not None:
                 progress(c1, T)
-        for p in pending:
-            p.result()
-    finally:
-        pool.shutdown(wait=True)
-        writer.close()
     inter = np.array(inter_frames, dtype=np.int64).reshape(-1, 3)
     write_imu_csv(tmp / "imu.csv", imu_samples(lambda tt: world @ script.camera(tt), T / fps, rng_imu))
     sheet = contact_sheet(sorted(preview, key=lambda x: x[0]), (dw * 2 if dw < 150 else dw, dh * 2 if dw < 150 else dh))

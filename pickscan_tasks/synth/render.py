@@ -6,8 +6,13 @@ No display and no GPU. One ray grid serves both outputs: rays go through depth-p
 (ray directions have z = 1 in the camera frame). The full grid is shaded and resampled to the RGB size.
 
 Scenes: one BVH holds the room and every resting object (rebuilt only when an object is picked up or put
-down); a small per-frame BVH holds the held object and the arm, and is cast only over the image rectangle
-they project into. The nearest hit of the two wins.
+down). The held object has a BVH of its own in its own frame (built once; the rays are moved into the
+object frame, which keeps their ``t``), and the arm a small per-frame BVH. Those two are cast only over the
+rays inside their silhouettes (the projected convex hull of each convex part, clipped at the near plane,
+dilated by 2 render pixels). The nearest hit wins.
+
+Shading is vectorised over the whole render grid (gathers in pixel order, so texture reads stay cache-
+friendly); no BLAS call is made per frame (it spins up threads that fight the worker processes).
 
 Frames: room frame (gravity-aligned, y up, metres); camera poses camera-to-room, OpenCV axes.
 """
@@ -16,10 +21,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import open3d as o3d
 
-from pickscan_tasks.synth.arm import SKIN, ArmPose
+from pickscan_tasks.synth.arm import _CAP_F, _CAP_V, SKIN, ArmPose
 from pickscan_tasks.synth.config import SceneConfig
 from pickscan_tasks.synth.scene import SceneObject, Surface
 
@@ -59,37 +65,96 @@ class Frame:
     radiance: np.ndarray
 
 
+#: Geometry nearer than this to the camera plane (m) is clipped away when finding silhouettes.
+SILHOUETTE_NEAR = 0.02
+#: Margin (render pixels) around silhouettes.
+SILHOUETTE_MARGIN = 2
+
+
+def _rotate(v: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """``v @ R.T`` for (N,3) float32 ``v`` and a (3,3) ``R``, without BLAS."""
+    R = np.asarray(R, np.float32)
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    out = np.empty((len(v), 3), np.float32)
+    for i in range(3):
+        out[:, i] = x * R[i, 0] + y * R[i, 1] + z * R[i, 2]
+    return out
+
+
+def _edges(faces: np.ndarray) -> np.ndarray:
+    """(E,2) unique undirected edges of a triangle list."""
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
+_ARM_PART_EDGES = _edges(_CAP_F)
+_ARM_PART_NV = len(_CAP_V)
+
+
 class _ObjectData:
+    """Per-face shading data of one object (object frame), and its ray-casting scene in that frame."""
+
     def __init__(self, obj: SceneObject) -> None:
         m = obj.mesh
-        self.faces = m.faces.astype(np.int64)
         self.vertices = m.vertices.astype(np.float32)
         self.faces_u32 = m.faces.astype(np.uint32)
-        self.face_normals_v = obj.normals[m.faces].astype(np.float32)  # (F,3,3)
+        # per face, the three corners' normals (and uvs / colours) side by side: one gather per hit
+        self.face_normals = np.ascontiguousarray(obj.normals[m.faces].astype(np.float32).reshape(-1, 9))
         if obj.albedo_texture is not None:
-            self.texture = obj.albedo_texture
-            self.face_uv = m.uv[m.faces].astype(np.float32)  # (F,3,2)
+            tex_lin = SRGB_TO_LINEAR[obj.albedo_texture]
+            self.S = tex_lin.shape[0]
+            self.tex_flat = np.ascontiguousarray(tex_lin.reshape(-1, 3))
+            self.face_uv = np.ascontiguousarray(m.uv[m.faces].astype(np.float32).reshape(-1, 6))
             self.face_col = None
         else:
-            self.texture = None
-            self.face_col = SRGB_TO_LINEAR[obj.vertex_albedo][m.faces]  # (F,3,3,3) linear
+            self.tex_flat = None
+            self.face_col = np.ascontiguousarray(SRGB_TO_LINEAR[obj.vertex_albedo][m.faces].reshape(-1, 9))
         self.shiny = obj.shiny
-        self.tex_lin = None if self.texture is None else SRGB_TO_LINEAR[self.texture]
+        self._local_scene = None
+        self._hull = None
 
-    def albedo(self, prim: np.ndarray, bary: np.ndarray) -> np.ndarray:
-        w = np.stack([1 - bary[:, 0] - bary[:, 1], bary[:, 0], bary[:, 1]], axis=1).astype(np.float32)
-        if self.tex_lin is not None:
-            uv = np.einsum("nk,nkc->nc", w, self.face_uv[prim])
-            S = self.tex_lin.shape[0]
+    @property
+    def local_scene(self):
+        """A ray-casting scene of the mesh in its own frame (built once; rays are moved into the object frame)."""
+        if self._local_scene is None:
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(o3d.core.Tensor(self.vertices), o3d.core.Tensor(self.faces_u32))
+            self._local_scene = scene
+        return self._local_scene
+
+    @property
+    def hull(self) -> tuple[np.ndarray, np.ndarray]:
+        """Vertices (H,3) float64 and edges (E,2) of the convex hull of the mesh (object frame)."""
+        if self._hull is None:
+            from scipy.spatial import ConvexHull
+
+            h = ConvexHull(self.vertices.astype(np.float64))
+            used = np.unique(h.simplices)
+            remap = np.full(len(self.vertices), -1, np.int64)
+            remap[used] = np.arange(len(used))
+            self._hull = (self.vertices[used].astype(np.float64), _edges(remap[h.simplices]))
+        return self._hull
+
+    def shade(self, prim: np.ndarray, bary: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(n,3) linear albedo and (n,3) unit normals (room frame, rotation ``rot``) at hits on faces ``prim``."""
+        w1 = bary[:, 0:1]
+        w2 = bary[:, 1:2]
+        w0 = 1 - w1 - w2
+        if self.tex_flat is not None:
+            fuv = np.take(self.face_uv, prim, axis=0)
+            uv = w0 * fuv[:, 0:2] + w1 * fuv[:, 2:4] + w2 * fuv[:, 4:6]
+            S = self.S
             col = np.clip((uv[:, 0] * (S - 1) + 0.5).astype(np.int32), 0, S - 1)
             row = np.clip(((1 - uv[:, 1]) * (S - 1) + 0.5).astype(np.int32), 0, S - 1)
-            return self.tex_lin[row, col]
-        return np.einsum("nk,nkc->nc", w, self.face_col[prim])
-
-    def normal(self, prim: np.ndarray, bary: np.ndarray) -> np.ndarray:
-        w = np.stack([1 - bary[:, 0] - bary[:, 1], bary[:, 0], bary[:, 1]], axis=1).astype(np.float32)
-        n = np.einsum("nk,nkc->nc", w, self.face_normals_v[prim])
-        return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-9)
+            albedo = np.take(self.tex_flat, row * S + col, axis=0)
+        else:
+            fc = np.take(self.face_col, prim, axis=0)
+            albedo = w0 * fc[:, 0:3] + w1 * fc[:, 3:6] + w2 * fc[:, 6:9]
+        fn = np.take(self.face_normals, prim, axis=0)
+        n = w0 * fn[:, 0:3] + w1 * fn[:, 3:6] + w2 * fn[:, 6:9]
+        length = np.sqrt(n[:, 0] * n[:, 0] + n[:, 1] * n[:, 1] + n[:, 2] * n[:, 2])
+        n /= np.maximum(length, np.float32(1e-9))[:, None]
+        return albedo, _rotate(n, rot)
 
 
 class Renderer:
@@ -100,36 +165,59 @@ class Renderer:
         K: (3,3) intrinsics at the depth resolution.
         surfaces: the room.
         objects: the table objects.
+        threads: ray-casting threads (0 = all cores; 1 inside a worker process).
     """
 
-    def __init__(self, cfg: SceneConfig, K: np.ndarray, surfaces: list[Surface], objects: list[SceneObject]) -> None:
+    def __init__(self, cfg: SceneConfig, K: np.ndarray, surfaces: list[Surface], objects: list[SceneObject], threads: int = 0) -> None:
         self.s = cfg.render_scale
+        self.threads = int(threads)
         dw, dh = cfg.depth_size
         self.Wr, self.Hr = dw * self.s, dh * self.s
         self.K = np.asarray(K, float)
         u = np.arange(self.Wr, dtype=np.float64) / self.s
         v = np.arange(self.Hr, dtype=np.float64) / self.s
         uu, vv = np.meshgrid(u, v)
-        self.dirs_cam = np.stack([(uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones_like(uu)], axis=-1).reshape(-1, 3).astype(np.float32)
-        self.dunit_cam = self.dirs_cam / np.linalg.norm(self.dirs_cam, axis=1, keepdims=True)
-        self.light_mat = np.stack([KEY_LIGHT, FILL_LIGHT, np.array([0.0, 1.0, 0.0])], axis=1).astype(np.float32)
+        # camera-frame ray directions (z = 1), one array per axis
+        self.dx = ((uu - K[0, 2]) / K[0, 0]).ravel().astype(np.float32)
+        self.dy = ((vv - K[1, 2]) / K[1, 1]).ravel().astype(np.float32)
+        self.inv_len = (1.0 / np.sqrt(self.dx.astype(np.float64) ** 2 + self.dy.astype(np.float64) ** 2 + 1.0)).astype(np.float32)
         self.surfaces = surfaces
-        # per face of each room part: the two world axes its texture is mapped along
-        self.surf_axes = []
-        for srf in surfaces:
+        self.n_surf = len(surfaces)
+        # every room part's texture in one flat atlas; per face: the two world axes its texture is mapped along
+        ax0s, ax1s, tex_parts = [], [], []
+        self.surf_face_off = np.zeros(len(surfaces), np.int64)
+        self.surf_tex_off = np.zeros(len(surfaces), np.int64)
+        self.surf_S = np.zeros(len(surfaces), np.int32)
+        self.surf_k = np.zeros(len(surfaces), np.float32)
+        nf = nt = 0
+        for i, srf in enumerate(surfaces):
             tri = srf.vertices[srf.faces]
             fn = np.abs(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
             dom = fn.argmax(axis=1)
-            a0 = np.where(dom == 0, 2, 0)
-            a1 = np.where(dom == 1, 2, 1)
-            self.surf_axes.append((a0.astype(np.int64), a1.astype(np.int64)))
-        self.surf_tex = [SRGB_TO_LINEAR[s.texture] for s in surfaces]
+            ax0s.append(np.where(dom == 0, 2, 0))
+            ax1s.append(np.where(dom == 1, 2, 1))
+            tex = SRGB_TO_LINEAR[srf.texture]
+            S = tex.shape[0]
+            tex_parts.append(tex.reshape(-1, 3))
+            self.surf_face_off[i], self.surf_tex_off[i], self.surf_S[i] = nf, nt, S
+            self.surf_k[i] = np.float32(S / srf.period)
+            nf += len(srf.faces)
+            nt += S * S
+        # whether face f's first / second texture axis is z (else x / y)
+        self.surf_ax0_z = np.concatenate(ax0s) == 2
+        self.surf_ax1_z = np.concatenate(ax1s) == 2
+        self.surf_atlas = np.ascontiguousarray(np.concatenate(tex_parts))
         self.objects = [_ObjectData(o) for o in objects]
         self.skin = SRGB_TO_LINEAR[np.asarray(cfg.arm.skin_rgb, np.uint8)]
         self.sleeve = SRGB_TO_LINEAR[np.asarray(cfg.arm.sleeve_rgb, np.uint8)]
         self._static_key = None
         self._static = None
-        self._static_entities: list[tuple[str, int, np.ndarray]] = []
+        self._static_objects: list[tuple[int, np.ndarray]] = []  # (object index, rotation) per static geometry after the room
+        self._rays = np.empty((self.Hr * self.Wr, 6), np.float32)
+        self._mask = np.zeros((self.Hr, self.Wr), np.uint8)
+        # tangents of the half field of view, with margin: the near part of the view frustum lies in |x|,|y| < tan * z
+        self._tan_x = 1.1 * max(K[0, 2] + 1, dw - K[0, 2]) / K[0, 0]
+        self._tan_y = 1.1 * max(K[1, 2] + 1, dh - K[1, 2]) / K[1, 1]
 
     # ------------------------------------------------------------------ scenes
     def _set_static(self, resting: dict[int, np.ndarray]) -> None:
@@ -137,27 +225,22 @@ class Renderer:
         if key == self._static_key:
             return
         scene = o3d.t.geometry.RaycastingScene()
-        ents = []
-        for i, s in enumerate(self.surfaces):
+        objs = []
+        for s in self.surfaces:
             scene.add_triangles(o3d.core.Tensor(s.vertices.astype(np.float32)), o3d.core.Tensor(s.faces.astype(np.uint32)))
-            ents.append(("surface", i, np.eye(3)))
         for k, pose in sorted(resting.items()):
             od = self.objects[k]
             v = od.vertices @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
             scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(v)), o3d.core.Tensor(od.faces_u32))
-            ents.append(("object", k, pose[:3, :3].astype(np.float32)))
-        self._static, self._static_entities, self._static_key = scene, ents, key
+            objs.append((k, pose[:3, :3].astype(np.float32)))
+        self._static, self._static_objects, self._static_key = scene, objs, key
 
-    @staticmethod
-    def _cast(scene, origin: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
-        rays = np.empty((len(dirs), 6), np.float32)
-        rays[:, :3] = origin
-        rays[:, 3:] = dirs
-        res = scene.cast_rays(o3d.core.Tensor(rays))
+    def _cast(self, scene, rays: np.ndarray) -> dict[str, np.ndarray]:
+        res = scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.threads)
         return {k: v.numpy() for k, v in res.items()}
 
     # ------------------------------------------------------------------ frame
-    def render(self, cam_pose: np.ndarray, object_poses: np.ndarray, held: int | None, arm: ArmPose | None) -> Frame:
+    def render(self, cam_pose: np.ndarray, object_poses: np.ndarray, held: int | None, arm: ArmPose | None, all_rays: bool = False) -> Frame:
         """Render one frame.
 
         Args:
@@ -165,138 +248,193 @@ class Renderer:
             object_poses: (K,4,4) object-to-room at this instant.
             held: index of the held object (rendered with the arm) or ``None``.
             arm: the arm, or ``None`` when it is not in play.
+            all_rays: cast the held object and the arm over the whole image, not just their silhouettes (a check).
         """
         resting = {k: object_poses[k] for k in range(len(self.objects)) if k != held}
         self._set_static(resting)
         R = cam_pose[:3, :3].astype(np.float32)
         origin = cam_pose[:3, 3].astype(np.float32)
-        dirs = self.dirs_cam @ R.T
-        n = len(dirs)
-        hit = self._cast(self._static, origin, dirs)
+        rays = self._rays
+        rays[:, :3] = origin
+        wd = []  # world ray directions, one array per axis
+        for i in range(3):
+            wd.append(self.dx * R[i, 0] + self.dy * R[i, 1] + R[i, 2])
+            rays[:, 3 + i] = wd[i]
+        hit = self._cast(self._static, rays)
         t = hit["t_hit"]
-        gid = hit["geometry_ids"].astype(np.int64)
+        # entity of each hit: 0..n_surf-1 room parts, then static objects, then the held object, then the arm
+        ent = hit["geometry_ids"].astype(np.int32)
         prim = hit["primitive_ids"].astype(np.int64)
         bary = hit["primitive_uvs"]
         fnorm = hit["primitive_normals"]
-        source = np.zeros(n, np.int8)  # 0 static, 1 dynamic
-        dyn_ents: list[tuple[str, int, np.ndarray]] = []
+        ents: list[tuple[str, int, np.ndarray | None]] = [("object", k, rot) for k, rot in self._static_objects]
         arm_part = None
-        if held is not None or arm is not None:
-            scene = o3d.t.geometry.RaycastingScene()
-            verts = []
-            if held is not None:
-                od = self.objects[held]
-                pose = object_poses[held]
-                v = od.vertices @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
-                scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(v)), o3d.core.Tensor(od.faces_u32))
-                dyn_ents.append(("object", held, pose[:3, :3].astype(np.float32)))
-                verts.append(v)
-            if arm is not None:
-                av, af, arm_part = arm.mesh()
-                av = av.astype(np.float32)
-                scene.add_triangles(o3d.core.Tensor(av), o3d.core.Tensor(af.astype(np.uint32)))
-                dyn_ents.append(("arm", 0, np.eye(3, dtype=np.float32)))
-                verts.append(av)
-            sel = self._dynamic_rays(np.concatenate(verts), cam_pose)
+        cam64 = np.asarray(cam_pose, np.float64)
+        if held is not None:
+            od = self.objects[held]
+            pose = object_poses[held]
+            hv, he = od.hull
+            sel = self._all_rays() if all_rays else self._silhouette_rays((hv @ pose[:3, :3].T + pose[:3, 3])[None], he, cam64)
             if sel is not None and len(sel):
-                h2 = self._cast(scene, origin, dirs[sel])
-                closer = h2["t_hit"] < t[sel]
-                idx = sel[closer]
-                t[idx] = h2["t_hit"][closer]
-                gid[idx] = h2["geometry_ids"][closer]
-                prim[idx] = h2["primitive_ids"][closer]
-                bary[idx] = h2["primitive_uvs"][closer]
-                fnorm[idx] = h2["primitive_normals"][closer]
-                source[idx] = 1
-        return self._shade(t, gid, prim, bary, fnorm, source, dyn_ents, arm_part, dirs, origin, self.dunit_cam @ R.T)
-
-    def _dynamic_rays(self, verts: np.ndarray, cam_pose: np.ndarray) -> np.ndarray | None:
-        """Indices of the render-grid rays inside the image rectangle the dynamic geometry projects into."""
-        R, c = cam_pose[:3, :3], cam_pose[:3, 3]
-        pc = (verts - c) @ R
-        front = pc[:, 2] > 1e-3
-        if not front.any():
-            return None
-        if (~front).any():
-            # geometry crosses the camera plane: the rectangle is unbounded; cast everything below its top row
-            u0, u1 = 0, self.Wr - 1
-            v_top = 0
-            pf = pc[front]
-            vv = (self.K[1, 1] * pf[:, 1] / pf[:, 2] + self.K[1, 2]) * self.s
-            v_top = int(np.clip(np.floor(vv.min()) - 2, 0, self.Hr - 1))
-            v0, v1 = v_top, self.Hr - 1
-        else:
-            uu = (self.K[0, 0] * pc[:, 0] / pc[:, 2] + self.K[0, 2]) * self.s
-            vv = (self.K[1, 1] * pc[:, 1] / pc[:, 2] + self.K[1, 2]) * self.s
-            u0, u1 = int(np.clip(np.floor(uu.min()) - 2, 0, self.Wr)), int(np.clip(np.ceil(uu.max()) + 2, -1, self.Wr - 1))
-            v0, v1 = int(np.clip(np.floor(vv.min()) - 2, 0, self.Hr)), int(np.clip(np.ceil(vv.max()) + 2, -1, self.Hr - 1))
-            if u0 > u1 or v0 > v1:
-                return None
-        rows = np.arange(v0, v1 + 1)
-        cols = np.arange(u0, u1 + 1)
-        return (rows[:, None] * self.Wr + cols[None, :]).ravel()
-
-    def _shade(self, t, gid, prim, bary, fnorm, source, dyn_ents, arm_part, dirs, origin, d_unit) -> Frame:
-        n = len(t)
-        inst = np.zeros(n, np.uint8)
-        albedo = np.zeros((n, 3), np.float32)
-        normal = fnorm
-        shiny = np.zeros(n, bool)
-        valid = np.isfinite(t)
-        key = source.astype(np.int64) * 1000 + np.where(valid, gid, 999)
-        order = np.argsort(key, kind="stable")
-        sorted_key = key[order]
-        groups = [(0, g, e) for g, e in enumerate(self._static_entities)] + [(1, g, e) for g, e in enumerate(dyn_ents)]
-        for src, g, (kind, idx, rot) in groups:
-            lo, hi = np.searchsorted(sorted_key, [src * 1000 + g, src * 1000 + g + 1])
-            if lo == hi:
-                continue
-            m = order[lo:hi]
-            if kind == "surface":
-                p = origin[None] + t[m, None] * dirs[m]
-                surf = self.surfaces[idx]
-                ax0, ax1 = self.surf_axes[idx]
-                fp = prim[m]
-                c0 = np.take_along_axis(p, ax0[fp][:, None], axis=1)[:, 0]
-                c1 = np.take_along_axis(p, ax1[fp][:, None], axis=1)[:, 0]
-                tex = self.surf_tex[idx]
-                S = tex.shape[0]
-                k = np.float32(S / surf.period)
-                col = (c0 * k).astype(np.int32) % S
-                row = (c1 * k).astype(np.int32) % S
-                albedo[m] = tex[row, col]
-            elif kind == "object":
-                od = self.objects[idx]
-                albedo[m] = od.albedo(prim[m], bary[m])
-                normal[m] = od.normal(prim[m], bary[m]) @ rot.T
-                inst[m] = idx + 1
-                if od.shiny:
-                    shiny[m] = True
+                # cast in the object frame: origin R^T (o - p), directions R^T d (lengths kept, so t is the same)
+                Ro = pose[:3, :3].astype(np.float32)
+                local = np.empty((len(sel), 6), np.float32)
+                local[:, :3] = (origin - pose[:3, 3].astype(np.float32)) @ Ro
+                d0, d1, d2 = wd[0][sel], wd[1][sel], wd[2][sel]
+                for i in range(3):
+                    local[:, 3 + i] = d0 * Ro[0, i] + d1 * Ro[1, i] + d2 * Ro[2, i]
+                self._merge(self._cast(od.local_scene, local), sel, self.n_surf + len(ents), t, ent, prim, bary, fnorm)
+            ents.append(("object", held, pose[:3, :3].astype(np.float32)))
+        if arm is not None:
+            av, af, arm_part = arm.mesh()
+            if all_rays:
+                sel = self._all_rays()
             else:
-                part = arm_part[prim[m]]
-                albedo[m] = np.where((part == SKIN)[:, None], self.skin[None], self.sleeve[None])
-                inst[m] = ARM_ID
+                sel = self._silhouette_rays(av.reshape(-1, _ARM_PART_NV, 3), _ARM_PART_EDGES, cam64)
+            if sel is not None and len(sel):
+                scene = o3d.t.geometry.RaycastingScene()
+                scene.add_triangles(o3d.core.Tensor(av.astype(np.float32)), o3d.core.Tensor(af.astype(np.uint32)))
+                self._merge(self._cast(scene, np.ascontiguousarray(rays[sel])), sel, self.n_surf + len(ents), t, ent, prim, bary, fnorm)
+            ents.append(("arm", 0, None))
+        return self._shade(t, ent, prim, bary, fnorm, ents, arm_part, wd, origin)
+
+    @staticmethod
+    def _merge(h2, sel, entity, t, ent, prim, bary, fnorm) -> None:
+        """Overwrite the hits of rays ``sel`` where ``h2`` (hits of one dynamic geometry) is nearer."""
+        closer = np.flatnonzero(h2["t_hit"] < t[sel])
+        idx = sel[closer]
+        t[idx] = h2["t_hit"][closer]
+        ent[idx] = entity
+        prim[idx] = h2["primitive_ids"][closer]
+        bary[idx] = np.take(h2["primitive_uvs"], closer, axis=0)
+        fnorm[idx] = np.take(h2["primitive_normals"], closer, axis=0)
+
+    def _all_rays(self) -> np.ndarray:
+        return np.arange(self.Hr * self.Wr)
+
+    def _silhouette_rays(self, parts: np.ndarray, edges: np.ndarray, cam_pose: np.ndarray) -> np.ndarray | None:
+        """Sorted indices of the render-grid rays that can hit any of the convex ``parts`` (P,V,3, room frame).
+
+        Each part's silhouette is the convex hull of its projected vertices in front of the plane
+        ``z = SILHOUETTE_NEAR`` (camera frame) and of the points where its ``edges`` (E,2, vertex pairs) cross
+        that plane; it is filled into a mask, dilated by ``SILHOUETTE_MARGIN`` pixels. A part whose bounding
+        box reaches into the frustum closer than that plane falls back to every ray.
+        """
+        R, c = cam_pose[:3, :3], cam_pose[:3, 3]
+        d = parts - c
+        pc = np.stack([d @ R[:, 0], d @ R[:, 1], d @ R[:, 2]], axis=-1)  # (P,V,3) camera frame
+        zc = SILHOUETTE_NEAR
+        z = pc[..., 2]
+        lo, hi = pc.min(axis=1), pc.max(axis=1)
+        near = lo[:, 2] < zc
+        # the frustum closer than zc lies in |x| < tan_x zc, |y| < tan_y zc, 0 < z < zc
+        reach = near & (hi[:, 2] > 0) & (lo[:, 0] < self._tan_x * zc) & (hi[:, 0] > -self._tan_x * zc) & (lo[:, 1] < self._tan_y * zc) & (hi[:, 1] > -self._tan_y * zc)
+        if reach.any():
+            return self._all_rays()
+        mask = self._mask
+        mask[:] = 0
+        fx, fy, cx, cy, s = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2], self.s
+        limit = 2.0**20
+        drawn = False
+        for p in range(len(pc)):
+            if hi[p, 2] <= zc:
+                continue
+            pts = pc[p]
+            if near[p]:
+                za, zb = z[p, edges[:, 0]], z[p, edges[:, 1]]
+                cross = (za - zc) * (zb - zc) < 0
+                a, b = pts[edges[cross, 0]], pts[edges[cross, 1]]
+                w = ((zc - za[cross]) / (zb[cross] - za[cross]))[:, None]
+                pts = np.concatenate([pts[z[p] >= zc], a + w * (b - a)])
+            uv = np.stack([(fx * pts[:, 0] / pts[:, 2] + cx) * s, (fy * pts[:, 1] / pts[:, 2] + cy) * s], axis=1)
+            if (uv.max(axis=0) < -SILHOUETTE_MARGIN).any() or uv[:, 0].min() > self.Wr + SILHOUETTE_MARGIN or uv[:, 1].min() > self.Hr + SILHOUETTE_MARGIN:
+                continue
+            if np.abs(uv).max() > limit:
+                return self._all_rays()
+            hull = cv2.convexHull(np.round(uv * 16).astype(np.int32))
+            cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
+            drawn = True
+        if not drawn:
+            return None
+        k = 2 * SILHOUETTE_MARGIN + 1
+        mask = cv2.dilate(mask, np.ones((k, k), np.uint8))
+        return np.flatnonzero(mask)
+
+    def _shade(self, t, ent, prim, bary, fnorm, ents, arm_part, wd, origin) -> Frame:
+        n = len(t)
+        valid = np.isfinite(t)
+        n_ent = self.n_surf + len(ents)
+        ent[~valid] = n_ent
+        # room parts, in pixel order over the whole grid (other pixels are overwritten below):
+        # planar texture mapping along the two axes of each face
+        is_surf = ent < self.n_surf
+        es = np.where(is_surf, ent, 0)
+        fp = np.take(self.surf_face_off, es) + np.where(is_surf, prim, 0)
+        tt = np.where(valid, t, np.float32(0))
+        px = origin[0] + tt * wd[0]
+        py = origin[1] + tt * wd[1]
+        pz = origin[2] + tt * wd[2]
+        c0 = np.where(np.take(self.surf_ax0_z, fp), pz, px)
+        c1 = np.where(np.take(self.surf_ax1_z, fp), pz, py)
+        S = np.take(self.surf_S, es)
+        k = np.take(self.surf_k, es)
+        col = (c0 * k).astype(np.int32) % S
+        row = (c1 * k).astype(np.int32) % S
+        albedo = np.take(self.surf_atlas, np.take(self.surf_tex_off, es) + row.astype(np.int64) * S + col, axis=0)
+        normal = fnorm
+        inst = np.zeros(n, np.uint8)
+        shiny = np.zeros(n, bool)
+        other = np.flatnonzero(valid & ~is_surf)
+        if len(other):
+            eo = ent[other]
+            order = np.argsort(eo.astype(np.int16), kind="stable")
+            bounds = np.concatenate([[0], np.cumsum(np.bincount(eo - self.n_surf, minlength=len(ents)))])
+            for j, (kind, idx, rot) in enumerate(ents):
+                lo, hi = bounds[j], bounds[j + 1]
+                if lo == hi:
+                    continue
+                m = other[order[lo:hi]]
+                if kind == "object":
+                    od = self.objects[idx]
+                    albedo[m], normal[m] = od.shade(prim[m], np.take(bary, m, axis=0), rot)
+                    inst[m] = idx + 1
+                    if od.shiny:
+                        shiny[m] = True
+                else:
+                    part = arm_part[prim[m]]
+                    albedo[m] = np.where((part == SKIN)[:, None], self.skin[None], self.sleeve[None])
+                    inst[m] = ARM_ID
         # normals face the camera
-        facing = np.einsum("ij,ij->i", normal, d_unit)
-        normal[facing > 0] *= -1
+        nx, ny, nz = (np.ascontiguousarray(normal[:, i]) for i in range(3))
+        il = self.inv_len
+        facing = (nx * wd[0] + ny * wd[1] + nz * wd[2]) * il
+        sign = np.where(facing > 0, np.float32(-1), np.float32(1))
+        nx *= sign
+        ny *= sign
+        nz *= sign
         cos_inc = np.abs(facing)
-        dots = normal @ self.light_mat  # (n,3): key, fill, up
-        np.clip(dots[:, :2], 0, None, out=dots[:, :2])
-        irr = dots @ np.array([0.78, 0.18, 0.08], np.float32) + np.float32(0.22)
+        kl, fl = KEY_LIGHT.astype(np.float32), FILL_LIGHT.astype(np.float32)
+        key = nx * kl[0] + ny * kl[1] + nz * kl[2]
+        fill = nx * fl[0] + ny * fl[1] + nz * fl[2]
+        irr = np.maximum(key, 0) * np.float32(0.78) + np.maximum(fill, 0) * np.float32(0.18) + ny * np.float32(0.08) + np.float32(0.22)
+        np.copyto(albedo, np.float32(0), where=~valid[:, None])
         rad = albedo * irr[:, None]
-        sh = np.flatnonzero(shiny & (dots[:, 0] > 0))
+        sh = np.flatnonzero(shiny & (key > 0))
         if len(sh):
-            half = KEY_LIGHT.astype(np.float32)[None] - d_unit[sh]
-            half /= np.linalg.norm(half, axis=1, keepdims=True)
-            sp = np.clip(np.einsum("ij,ij->i", normal[sh], half), 0, 1)
+            ils = il[sh]
+            hx = kl[0] - wd[0][sh] * ils
+            hy = kl[1] - wd[1][sh] * ils
+            hz = kl[2] - wd[2][sh] * ils
+            hl = np.sqrt(hx * hx + hy * hy + hz * hz)
+            sp = np.clip((nx[sh] * hx + ny[sh] * hy + nz[sh] * hz) / hl, 0, 1)
             sp = sp * sp
             sp = sp * sp
             sp = sp * sp
             sp = sp * sp * sp * sp  # ^32: Blinn-Phong highlight
             rad[sh] += (0.45 * sp)[:, None]
-        rad[~valid] = np.array([0.6, 0.62, 0.65], np.float32)
-        t = np.where(valid, t, np.inf).astype(np.float32)
+        np.copyto(rad, np.array([0.6, 0.62, 0.65], np.float32), where=~valid[:, None])
         H, W = self.Hr, self.Wr
+        normal = np.stack([nx, ny, nz], axis=-1)
         return Frame(
             t=t.reshape(H, W), instance=inst.reshape(H, W), albedo=albedo.reshape(H, W, 3), normal=normal.reshape(H, W, 3),
             cos_incidence=cos_inc.reshape(H, W), shiny=shiny.reshape(H, W), radiance=rad.reshape(H, W, 3),
