@@ -41,20 +41,24 @@ class ArmSegmenter(Protocol):
         ...
 
 
-def colour_bins(rgb: np.ndarray, bins: int) -> np.ndarray:
-    """Histogram bin index of each pixel, in YCrCb with ``bins`` levels per channel (luma coarser by 2).
+#: Luma levels of the colour histograms. Few: shading changes luma far more than chroma, and a held object
+#: turned to the light must still look like itself.
+LUMA_BINS = 8
 
-    Chroma carries most of the arm/scene difference and is less affected by shading than RGB.
+
+def colour_bins(rgb: np.ndarray, bins: int) -> np.ndarray:
+    """Histogram bin index of each pixel, in YCrCb with ``bins`` levels per chroma channel and
+    :data:`LUMA_BINS` luma levels.
 
     Args:
         rgb: (..., 3) uint8 RGB.
 
     Returns:
-        (...) int32 indices in [0, (bins//2) * bins * bins).
+        (...) int32 indices in [0, LUMA_BINS * bins * bins).
     """
     shape = rgb.shape[:-1]
     ycc = cv2.cvtColor(np.ascontiguousarray(rgb.reshape(-1, 1, 3)), cv2.COLOR_RGB2YCrCb).reshape(-1, 3).astype(np.int32)
-    y = ycc[:, 0] * (bins // 2) // 256
+    y = ycc[:, 0] * LUMA_BINS // 256
     cr = ycc[:, 1] * bins // 256
     cb = ycc[:, 2] * bins // 256
     return ((y * bins + cr) * bins + cb).reshape(shape)
@@ -65,7 +69,7 @@ class ColourModel:
     """Per-colour log-odds of "arm" against "not arm".
 
     Attributes:
-        log_odds: (bins//2 * bins * bins,) float32, log P(colour | arm) - log P(colour | not arm).
+        log_odds: (LUMA_BINS * bins * bins,) float32, log P(colour | arm) - log P(colour | not arm).
         bins: levels per chroma channel.
     """
 
@@ -75,7 +79,7 @@ class ColourModel:
     @classmethod
     def learn(cls, arm_rgb: np.ndarray, scene_rgb: np.ndarray, bins: int) -> ColourModel:
         """From (N,3) uint8 arm pixels and (M,3) uint8 scene pixels."""
-        size = (bins // 2) * bins * bins
+        size = LUMA_BINS * bins * bins
         arm = np.bincount(colour_bins(arm_rgb, bins).ravel(), minlength=size).astype(np.float64)
         scene = np.bincount(colour_bins(scene_rgb, bins).ravel(), minlength=size).astype(np.float64)
         # Smoothing in probability, the same for both classes, so that a colour seen in neither (a held object's
