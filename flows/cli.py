@@ -19,12 +19,6 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, help="PickScan: di
 console = Console()
 err_console = Console(stderr=True)
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-DEMO_CAPTURE = REPO_ROOT.parent / "shared" / "data" / "real" / "kinect5"
-#: Intrinsics of the kinect5 frames, as published with them (shared/data/README.md).
-DEMO_INTRINSICS = (518.0, 519.0, 325.5, 253.5)
-
-
 class _HideBadInputTracebacks(logging.Filter):
     """Drop Prefect's log records that carry a bad-input exception: the CLI prints those as one line."""
 
@@ -157,16 +151,24 @@ def info(
 
 @app.command()
 def demo(
-    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the demo's outputs.")] = Path("demo-output"),
-    data: Annotated[Path, typer.Option(help="The demo capture.")] = DEMO_CAPTURE,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the demo's capture and run.")] = Path("demo-output"),
 ) -> None:
-    """Run the main job on the embedded default capture (the real kinect5 frames) and describe the result."""
-    from flows.ingest import ingest_flow
-    from pickscan_tasks.config import IngestParams
+    """The main job on the embedded default: generate the `tiny` synthetic capture and discover its objects."""
+    from flows.process_scan import process_scan
+    from pickscan_tasks.config import PickScanConfig
+    from pickscan_tasks.synth.config import preset
+    from pickscan_tasks.synth.generate import generate
+    from storage.ground_truth import GroundTruth
 
-    params = IngestParams(intrinsics=DEMO_INTRINSICS)
-    ref = _run_guarded(ingest_flow, data, out / "scan.zarr", params, True)
-    _print_summary(ref.store, False)
+    capture = out / "capture"
+    if not (capture / "gt.zarr" / "zarr.json").is_file():
+        console.print(f"generating the synthetic capture {capture} (preset tiny)")
+        generate(preset("tiny"), capture)
+    discovery = _run_guarded(process_scan, capture / "scan.r3d", out / "run", PickScanConfig())
+    _print_discovery(out / "run", discovery)
+    truth = GroundTruth.open(capture / "gt.zarr")
+    spans = ", ".join(f"{truth.object_names[k]} frames {a}-{b}" for k, a, b in truth.interactions.tolist())
+    console.print(f"ground truth: static phase ends at frame {truth.static_end_frame}; handled: {spans}")
 
 
 @app.command("config")

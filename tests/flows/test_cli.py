@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tests.captures import BAD_KINDS, make_bad_r3d, write_test_r3d
-from tests.conftest import KINECT5
+from tests.conftest import KINECT5, KINECT5_INTRINSICS
 
 PICKSCAN = [sys.executable, "-m", "flows.cli"]
 
@@ -74,10 +74,10 @@ def test_config_prints_resolved_parameters():
     assert done.returncode == 0 and yaml.safe_load(done.stdout)["ingest"]["chunk_frames"] == 64
 
 
-def test_demo_ingests_the_real_kinect5_frames(prefect_server, tmp_path):
-    done = run_cli("demo", "--out", tmp_path / "demo")
+def test_ingest_of_the_real_kinect5_frames(prefect_server, tmp_path):
+    done = run_cli("ingest", KINECT5, "--out", tmp_path / "k5.zarr", "--intrinsics", ",".join(map(str, KINECT5_INTRINSICS)), "--json")
     assert done.returncode == 0, done.stderr
-    info = json.loads(run_cli("info", tmp_path / "demo" / "scan.zarr", "--json").stdout)
+    info = json.loads(done.stdout)
     assert info["frames"] == 5 and (info["width"], info["height"]) == (640, 480)
     assert info["source"] == str(KINECT5.resolve()) and info["trajectory_length_m"] == pytest.approx(2.099, abs=1e-3)
     assert 0.6 < info["depth_valid_fraction"] < 0.8  # measured 0.704: real Kinect holes
