@@ -98,7 +98,7 @@ class PoseParams(Section):
     keyframe_interval_s: float = Field(0.25, gt=0)
     """Refine one frame per this many seconds and interpolate the correction between them (VIO drift is slow)."""
 
-    max_correspondence_m: float = Field(0.03, gt=0)
+    max_correspondence_m: float = Field(0.015, gt=0)
     """ICP correspondence distance."""
 
     iterations: int = Field(8, ge=1)
@@ -106,6 +106,9 @@ class PoseParams(Section):
 
     sample_points: int = Field(1500, ge=100)
     """Static points per frame used for ICP (random, seeded)."""
+
+    smoothing_keyframes: int = Field(9, ge=1)
+    """Running median of the keyframe corrections over this many keyframes (odd; 1 = none)."""
 
 
 class InitialCloudParams(Section):

@@ -76,6 +76,26 @@ def icp_point_to_plane(
     return T, inlier_fraction
 
 
+def smooth_corrections(corrections: np.ndarray, window: int) -> np.ndarray:
+    """Running median (over ``window`` keyframes, odd) of the corrections' translations and rotation vectors.
+
+    VIO drift changes slowly, while single-keyframe ICP errors (a big arm in view, a textureless frame) are
+    spikes: a median keeps the first and removes the second.
+    """
+    from pickscan_tasks.interactions import nan_median_filter
+
+    if window <= 1 or len(corrections) < 3:
+        return corrections
+    window = min(window, len(corrections) - (1 - len(corrections) % 2))
+    out = corrections.copy()
+    rotvec = Rotation.from_matrix(corrections[:, :3, :3]).as_rotvec()
+    for d in range(3):
+        out[:, d, 3] = nan_median_filter(corrections[:, d, 3], window)
+        rotvec[:, d] = nan_median_filter(rotvec[:, d], window)
+    out[:, :3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    return out
+
+
 def interpolate_corrections(frames: np.ndarray, corrections: np.ndarray, num_frames: int) -> np.ndarray:
     """Corrections at keyframes -> (T,4,4) corrections for every frame (slerp + linear, held at the ends).
 
@@ -127,7 +147,7 @@ def refine_poses(read_depth, vio: np.ndarray, K: np.ndarray, cloud: np.ndarray, 
         corrections.append(refined @ np.linalg.inv(vio[f]))
         inliers.append(inlier)
         used.append(int(f))
-    correction = interpolate_corrections(np.asarray(used, float), np.asarray(corrections).reshape(-1, 4, 4), T)
+    correction = interpolate_corrections(np.asarray(used, float), smooth_corrections(np.asarray(corrections).reshape(-1, 4, 4), params.smoothing_keyframes), T)
     refined = correction @ vio
     shift = np.linalg.norm(refined[:, :3, 3] - vio[:, :3, 3], axis=1)
     summary = {

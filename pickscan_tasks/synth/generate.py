@@ -22,7 +22,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable
-from contextlib import closing
+from contextlib import closing, nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -36,7 +36,7 @@ from pickscan_tasks.synth.render import ARM_ID, Renderer
 from pickscan_tasks.synth.scene import SceneObject, Surface, build_room, load_objects, place_objects
 from pickscan_tasks.synth.r3d_frames import EncodedFrame, EncodedRecord3DWriter, encode_frame
 from pickscan_tasks.synth.sensor import RGBSensor, imu_samples, lidar_depth, vio_poses
-from pickscan_tasks.synth.workers import ordered_map
+from pickscan_tasks.synth.workers import OrderedMap
 from storage.geometry import invert_rigid, scale_intrinsics
 from storage.ground_truth import GroundTruthWriter
 from storage.imu import write_imu_csv
@@ -261,6 +261,15 @@ def _render_only(o: SceneObject) -> SceneObject:
 
 
 def _generate_into(cfg: SceneConfig, tmp: Path, progress, workers: int = 1) -> SynthResult:
+    if cfg.max_frames is not None:
+        workers = min(workers, -(-cfg.max_frames // cfg.chunk_frames))
+    # the workers start first: they boot while this process plans the capture and writes the meshes
+    pool = OrderedMap(_worker_init, _worker_chunk, workers) if workers > 1 else None
+    with closing(pool) if pool is not None else nullcontext():
+        return _generate_with(cfg, tmp, progress, pool)
+
+
+def _generate_with(cfg: SceneConfig, tmp: Path, progress, pool: OrderedMap | None) -> SynthResult:
     seeds = np.random.SeedSequence(cfg.seed).spawn(6)
     rng_place, rng_room, rng_plan, rng_vio, rng_imu = (np.random.default_rng(s) for s in seeds[:5])
     objs = load_objects(cfg)
@@ -294,21 +303,19 @@ def _generate_into(cfg: SceneConfig, tmp: Path, progress, workers: int = 1) -> S
     preview: list = []
     job = _RenderJob(cfg=cfg, K=K, room=room, objects=[_render_only(o) for o in objs], script=script, cams_room=cams_room, times=times, bank_seed=seeds[5], preview_idx=preview_idx)
     chunks = [(c0, min(c0 + cfg.chunk_frames, T)) for c0 in range(0, T, cfg.chunk_frames)]
-    workers = max(1, min(workers, len(chunks)))
     (tmp / "meshes").mkdir()
     for o in objs:
         write_glb(tmp / "meshes" / f"{o.name}.glb", o.mesh)
     with open(tmp / "scene.yaml", "w", encoding="utf-8") as fh:
         yaml.safe_dump(cfg.model_dump(mode="json"), fh, sort_keys=False)
-
     gt = GroundTruthWriter(tmp / "gt.zarr", num_frames=T, height=dh, width=dw, object_names=names, chunk_frames=cfg.chunk_frames, fps=fps, K=K, attrs={"rgb_K": K_rgb.tolist(), "rgb_size": list(cfg.rgb_size), "depth_size": list(cfg.depth_size), "seed": cfg.seed})
-    arm_first = T
-    if workers > 1:
-        rendered = ordered_map(_worker_init, job, _worker_chunk, chunks, workers)
+    if pool is not None:
+        rendered = pool.start(job, chunks)
     else:
         local = _FrameRenderer(job, threads=0)
         rendered = (local.chunk(c0, c1) for c0, c1 in chunks)
-    with closing(rendered), EncodedRecord3DWriter(tmp / "scan.r3d", K_rgb, (W, H), (dw, dh), fps, jpeg_quality=cfg.jpeg_quality) as writer:
+    arm_first = T
+    with EncodedRecord3DWriter(tmp / "scan.r3d", K_rgb, (W, H), (dw, dh), fps, jpeg_quality=cfg.jpeg_quality) as writer:
         for res in rendered:
             c0 = res.start
             c1 = c0 + len(res.frames)

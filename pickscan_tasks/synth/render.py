@@ -5,11 +5,14 @@ No display and no GPU. One ray grid serves both outputs: rays go through depth-p
 (integer pixel centres, intrinsics ``K`` at the depth resolution) and its ``t_hit`` is that pixel's z-depth
 (ray directions have z = 1 in the camera frame). The full grid is shaded and resampled to the RGB size.
 
-Scenes: one BVH holds the room and every resting object (rebuilt only when an object is picked up or put
-down). The held object has a BVH of its own in its own frame (built once; the rays are moved into the
-object frame, which keeps their ``t``), and the arm a small per-frame BVH. Those two are cast only over the
-rays inside their silhouettes (the projected convex hull of each convex part, clipped at the near plane,
-dilated by 2 render pixels). The nearest hit wins.
+Scenes: room parts that are axis-aligned boxes or rectangles (all of :func:`~pickscan_tasks.synth.scene.build_room`'s)
+are intersected analytically (slab method), for every ray; any other room part goes into the BVH of the
+resting objects (rebuilt only when an object is picked up or put down). The held object has a BVH of its
+own in its own frame (built once; the rays are moved into the object frame, which keeps their ``t``), and
+the arm a small per-frame BVH. Each BVH is cast only over the rays inside the silhouettes of what it holds
+(the projected convex hull of each convex part, clipped at a near plane, dilated by 2 render pixels),
+which gives exactly the hits of casting every ray, at a fraction of the cost (Open3D spends about 0.1 us
+per ray even on an empty scene). The nearest hit wins.
 
 Shading is vectorised over the whole render grid (gathers in pixel order, so texture reads stay cache-
 friendly); no BLAS call is made per frame (it spins up threads that fight the worker processes).
@@ -89,6 +92,7 @@ def _edges(faces: np.ndarray) -> np.ndarray:
 
 _ARM_PART_EDGES = _edges(_CAP_F)
 _ARM_PART_NV = len(_CAP_V)
+_QUAD_EDGES = np.array([[0, 2], [2, 1], [1, 3], [3, 0]])
 
 
 class _ObjectData:
@@ -157,6 +161,62 @@ class _ObjectData:
         return albedo, _rotate(n, rot)
 
 
+class _Hits:
+    """The nearest hit of every ray of the render grid (n rays), filled by the analytic room and the BVHs."""
+
+    def __init__(self, n: int) -> None:
+        self.t = np.full(n, np.inf, np.float32)
+        self.ent = np.full(n, -1, np.int32)
+        self.prim = np.zeros(n, np.int64)
+        self.bary = np.zeros((n, 2), np.float32)
+        self.normal = [np.zeros(n, np.float32) for _ in range(3)]
+        self.axis = np.full(n, -1, np.int8)  # room parts: axis of the face normal (texture axes follow); else -1
+
+
+class _AnalyticPart:
+    """An axis-aligned box (``flat = None``) or rectangle (``flat`` = the axis it is perpendicular to)."""
+
+    def __init__(self, index: int, lo: np.ndarray, hi: np.ndarray, flat: int | None) -> None:
+        self.index, self.lo, self.hi, self.flat = index, lo.astype(np.float32), hi.astype(np.float32), flat
+
+    @staticmethod
+    def detect(index: int, srf: Surface) -> _AnalyticPart | None:
+        """The analytic form of room part ``srf`` if it is exactly an axis-aligned box or rectangle."""
+        v = np.asarray(srf.vertices, np.float32).astype(np.float64)
+        tri = v[srf.faces]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        ext = hi - lo
+        corners = {tuple(c) for c in v}
+        if len(v) == 8 and len(srf.faces) == 12 and (ext > 0).all():
+            want = {(x, y, z) for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])}
+            if corners == want and np.isclose(area, 2 * (ext[0] * ext[1] + ext[1] * ext[2] + ext[0] * ext[2]), rtol=1e-6):
+                return _AnalyticPart(index, lo, hi, None)
+        if len(v) == 4 and len(srf.faces) == 2 and (ext == 0).sum() == 1:
+            a = int(np.flatnonzero(ext == 0)[0])
+            b, c = [i for i in range(3) if i != a]
+            want = {(x, y) for x in (lo[b], hi[b]) for y in (lo[c], hi[c])}
+            if {(q[b], q[c]) for q in v} == want and np.isclose(area, ext[b] * ext[c], rtol=1e-6):
+                return _AnalyticPart(index, lo, hi, a)
+        return None
+
+    def corners(self) -> np.ndarray:
+        lo, hi = self.lo.astype(np.float64), self.hi.astype(np.float64)
+        return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+    def faces(self) -> list[tuple[int, float, int, np.ndarray, np.ndarray]]:
+        """Its faces as axis-aligned rectangles: (normal axis, plane value, outward side +1/-1 or 0 for both, lo, hi)."""
+        if self.flat is not None:
+            return [(self.flat, float(self.lo[self.flat]), 0, self.lo, self.hi)]
+        out = []
+        for a in range(3):
+            for side, v in ((-1, self.lo[a]), (1, self.hi[a])):
+                lo, hi = self.lo.copy(), self.hi.copy()
+                lo[a] = hi[a] = v
+                out.append((a, float(v), side, lo, hi))
+        return out
+
+
 class Renderer:
     """Renders frames of one scene.
 
@@ -183,8 +243,8 @@ class Renderer:
         self.inv_len = (1.0 / np.sqrt(self.dx.astype(np.float64) ** 2 + self.dy.astype(np.float64) ** 2 + 1.0)).astype(np.float32)
         self.surfaces = surfaces
         self.n_surf = len(surfaces)
-        # every room part's texture in one flat atlas; per face: the two world axes its texture is mapped along
-        ax0s, ax1s, tex_parts = [], [], []
+        # every room part's texture in one flat atlas; per face: the axis of its normal (texture axes follow)
+        doms, tex_parts = [], []
         self.surf_face_off = np.zeros(len(surfaces), np.int64)
         self.surf_tex_off = np.zeros(len(surfaces), np.int64)
         self.surf_S = np.zeros(len(surfaces), np.int32)
@@ -193,9 +253,7 @@ class Renderer:
         for i, srf in enumerate(surfaces):
             tri = srf.vertices[srf.faces]
             fn = np.abs(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
-            dom = fn.argmax(axis=1)
-            ax0s.append(np.where(dom == 0, 2, 0))
-            ax1s.append(np.where(dom == 1, 2, 1))
+            doms.append(fn.argmax(axis=1))
             tex = SRGB_TO_LINEAR[srf.texture]
             S = tex.shape[0]
             tex_parts.append(tex.reshape(-1, 3))
@@ -203,17 +261,26 @@ class Renderer:
             self.surf_k[i] = np.float32(S / srf.period)
             nf += len(srf.faces)
             nt += S * S
-        # whether face f's first / second texture axis is z (else x / y)
-        self.surf_ax0_z = np.concatenate(ax0s) == 2
-        self.surf_ax1_z = np.concatenate(ax1s) == 2
+        self.surf_dom = np.concatenate(doms).astype(np.int8)
         self.surf_atlas = np.ascontiguousarray(np.concatenate(tex_parts))
+        self.analytic = [a for a in (_AnalyticPart.detect(i, s) for i, s in enumerate(surfaces)) if a is not None]
+        self.room_faces = []
+        for part in self.analytic:
+            for a, v, side, lo, hi in part.faces():
+                b, c = [i for i in range(3) if i != a]
+                corners = np.array([lo, hi, lo, lo], np.float64)
+                corners[2, b], corners[3, c] = hi[b], hi[c]
+                self.room_faces.append((part.index, a, v, side, lo, hi, corners))
+        done = {a.index for a in self.analytic}
+        self.meshed_surfaces = [i for i in range(len(surfaces)) if i not in done]
         self.objects = [_ObjectData(o) for o in objects]
         self.skin = SRGB_TO_LINEAR[np.asarray(cfg.arm.skin_rgb, np.uint8)]
         self.sleeve = SRGB_TO_LINEAR[np.asarray(cfg.arm.sleeve_rgb, np.uint8)]
         self._static_key = None
         self._static = None
-        self._static_objects: list[tuple[int, np.ndarray]] = []  # (object index, rotation) per static geometry after the room
-        self._rays = np.empty((self.Hr * self.Wr, 6), np.float32)
+        self._static_entity = np.zeros(0, np.int32)  # geometry id in the static BVH -> entity
+        self._static_objects: list[tuple[int, np.ndarray]] = []  # (object index, rotation) per resting object, in entity order
+        self._static_hulls: list[tuple[np.ndarray, np.ndarray]] = []
         self._mask = np.zeros((self.Hr, self.Wr), np.uint8)
         # tangents of the half field of view, with margin: the near part of the view frustum lies in |x|,|y| < tan * z
         self._tan_x = 1.1 * max(K[0, 2] + 1, dw - K[0, 2]) / K[0, 0]
@@ -225,15 +292,22 @@ class Renderer:
         if key == self._static_key:
             return
         scene = o3d.t.geometry.RaycastingScene()
-        objs = []
-        for s in self.surfaces:
+        entity, objs, hulls = [], [], []
+        for i in self.meshed_surfaces:
+            s = self.surfaces[i]
             scene.add_triangles(o3d.core.Tensor(s.vertices.astype(np.float32)), o3d.core.Tensor(s.faces.astype(np.uint32)))
-        for k, pose in sorted(resting.items()):
+            entity.append(i)
+        for j, (k, pose) in enumerate(sorted(resting.items())):
             od = self.objects[k]
             v = od.vertices @ pose[:3, :3].T.astype(np.float32) + pose[:3, 3].astype(np.float32)
             scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(v)), o3d.core.Tensor(od.faces_u32))
+            entity.append(self.n_surf + j)
             objs.append((k, pose[:3, :3].astype(np.float32)))
+            hv, he = od.hull
+            hulls.append((hv @ pose[:3, :3].T + pose[:3, 3], he))
         self._static, self._static_objects, self._static_key = scene, objs, key
+        self._static_entity = np.asarray(entity, np.int32)
+        self._static_hulls = hulls
 
     def _cast(self, scene, rays: np.ndarray) -> dict[str, np.ndarray]:
         res = scene.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.threads)
@@ -248,33 +322,36 @@ class Renderer:
             object_poses: (K,4,4) object-to-room at this instant.
             held: index of the held object (rendered with the arm) or ``None``.
             arm: the arm, or ``None`` when it is not in play.
-            all_rays: cast the held object and the arm over the whole image, not just their silhouettes (a check).
+            all_rays: cast every BVH over the whole image, not just the silhouettes (a check of those).
         """
         resting = {k: object_poses[k] for k in range(len(self.objects)) if k != held}
         self._set_static(resting)
         R = cam_pose[:3, :3].astype(np.float32)
         origin = cam_pose[:3, 3].astype(np.float32)
-        rays = self._rays
-        rays[:, :3] = origin
-        wd = []  # world ray directions, one array per axis
-        for i in range(3):
-            wd.append(self.dx * R[i, 0] + self.dy * R[i, 1] + R[i, 2])
-            rays[:, 3 + i] = wd[i]
-        hit = self._cast(self._static, rays)
-        t = hit["t_hit"]
-        # entity of each hit: 0..n_surf-1 room parts, then static objects, then the held object, then the arm
-        ent = hit["geometry_ids"].astype(np.int32)
-        prim = hit["primitive_ids"].astype(np.int64)
-        bary = hit["primitive_uvs"]
-        fnorm = hit["primitive_normals"]
-        ents: list[tuple[str, int, np.ndarray | None]] = [("object", k, rot) for k, rot in self._static_objects]
-        arm_part = None
         cam64 = np.asarray(cam_pose, np.float64)
+        n = self.Hr * self.Wr
+        wd = [self.dx * R[i, 0] + self.dy * R[i, 1] + R[i, 2] for i in range(3)]  # world ray directions per axis
+        # the hit of every ray: t, entity (0..n_surf-1 room parts, then resting objects, the held object, the arm),
+        # primitive, barycentrics, normal (per axis) and, for room parts, the axis of the face normal
+        h = _Hits(n)
+        self._room(origin, cam64, wd, h)
+        for i in range(3):
+            h.normal[i] = (h.axis == i).astype(np.float32)
+        ents: list[tuple[str, int, np.ndarray | None]] = [("object", k, rot) for k, rot in self._static_objects]
+        # resting objects (and any room part that is not analytic)
+        if len(self._static_entity):
+            if self.meshed_surfaces or all_rays:
+                sel = self._all_rays()
+            else:
+                sel = self._silhouette_rays([v for v, _ in self._static_hulls], [e for _, e in self._static_hulls], cam64)
+            if sel is not None and len(sel):
+                hit = self._cast(self._static, self._rays(origin, wd, sel))
+                self._merge(hit, sel, self._static_entity, h)
         if held is not None:
             od = self.objects[held]
             pose = object_poses[held]
             hv, he = od.hull
-            sel = self._all_rays() if all_rays else self._silhouette_rays((hv @ pose[:3, :3].T + pose[:3, 3])[None], he, cam64)
+            sel = self._all_rays() if all_rays else self._silhouette_rays([hv @ pose[:3, :3].T + pose[:3, 3]], [he], cam64)
             if sel is not None and len(sel):
                 # cast in the object frame: origin R^T (o - p), directions R^T d (lengths kept, so t is the same)
                 Ro = pose[:3, :3].astype(np.float32)
@@ -283,105 +360,175 @@ class Renderer:
                 d0, d1, d2 = wd[0][sel], wd[1][sel], wd[2][sel]
                 for i in range(3):
                     local[:, 3 + i] = d0 * Ro[0, i] + d1 * Ro[1, i] + d2 * Ro[2, i]
-                self._merge(self._cast(od.local_scene, local), sel, self.n_surf + len(ents), t, ent, prim, bary, fnorm)
+                self._merge(self._cast(od.local_scene, local), sel, np.array([self.n_surf + len(ents)], np.int32), h)
             ents.append(("object", held, pose[:3, :3].astype(np.float32)))
+        arm_part = None
         if arm is not None:
             av, af, arm_part = arm.mesh()
-            if all_rays:
-                sel = self._all_rays()
-            else:
-                sel = self._silhouette_rays(av.reshape(-1, _ARM_PART_NV, 3), _ARM_PART_EDGES, cam64)
+            parts = av.reshape(-1, _ARM_PART_NV, 3)
+            sel = self._all_rays() if all_rays else self._silhouette_rays(list(parts), [_ARM_PART_EDGES] * len(parts), cam64)
             if sel is not None and len(sel):
                 scene = o3d.t.geometry.RaycastingScene()
                 scene.add_triangles(o3d.core.Tensor(av.astype(np.float32)), o3d.core.Tensor(af.astype(np.uint32)))
-                self._merge(self._cast(scene, np.ascontiguousarray(rays[sel])), sel, self.n_surf + len(ents), t, ent, prim, bary, fnorm)
+                self._merge(self._cast(scene, self._rays(origin, wd, sel)), sel, np.array([self.n_surf + len(ents)], np.int32), h)
             ents.append(("arm", 0, None))
-        return self._shade(t, ent, prim, bary, fnorm, ents, arm_part, wd, origin)
+        return self._shade(h, ents, arm_part, wd, origin)
+
+    def _room(self, origin: np.ndarray, cam_pose: np.ndarray, wd: list[np.ndarray], h: _Hits) -> None:
+        """Nearest hits on the analytic room parts: each face that faces the camera, over its image rectangle."""
+        H, W = self.Hr, self.Wr
+        d2 = [d.reshape(H, W) for d in wd]
+        t2, e2, a2 = h.t.reshape(H, W), h.ent.reshape(H, W), h.axis.reshape(H, W)
+        for index, a, v, side, lo, hi, corners in self.room_faces:
+            if (side > 0 and origin[a] <= v) or (side < 0 and origin[a] >= v) or (side == 0 and origin[a] == v):
+                continue  # seen from behind (a box face) or edge-on
+            b, c = [i for i in range(3) if i != a]
+            rect = self._rect(corners, _QUAD_EDGES, cam_pose)
+            if rect is None:
+                continue
+            v0, v1, u0, u1 = rect
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (np.float32(v) - origin[a]) / d2[a][v0:v1, u0:u1]
+            ok = t > 0
+            for i in (b, c):
+                q = origin[i] + t * d2[i][v0:v1, u0:u1]
+                ok &= (q >= lo[i]) & (q <= hi[i])
+            tv = t2[v0:v1, u0:u1]
+            ok &= t < tv
+            np.copyto(tv, t, where=ok)
+            e2[v0:v1, u0:u1][ok] = index
+            a2[v0:v1, u0:u1][ok] = a
+
+    def _rect(self, verts: np.ndarray, edges: np.ndarray, cam_pose: np.ndarray) -> tuple[int, int, int, int] | None:
+        """Row and column range ``(v0, v1, u0, u1)`` (ends exclusive) of the rays that can hit a convex part, or None."""
+        uv = self._project_clipped(verts, edges, cam_pose)
+        if uv is None:
+            return None
+        if isinstance(uv, str):
+            return 0, self.Hr, 0, self.Wr
+        m = SILHOUETTE_MARGIN
+        u0, v0 = np.floor(uv.min(axis=0)).astype(int) - m
+        u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + m + 1
+        u0, v0 = max(u0, 0), max(v0, 0)
+        u1, v1 = min(u1, self.Wr), min(v1, self.Hr)
+        if u0 >= u1 or v0 >= v1:
+            return None
+        return v0, v1, u0, u1
+
+    def _project_clipped(self, verts: np.ndarray, edges: np.ndarray, cam_pose: np.ndarray):
+        """Render-grid pixel coordinates (n,2) of a convex part's vertices clipped at ``z = SILHOUETTE_NEAR``.
+
+        None when nothing of it is in front of the camera; ``"all"`` when it reaches into the view frustum
+        closer than that plane (or projects absurdly far), so every ray must be tested.
+        """
+        R, c = cam_pose[:3, :3], cam_pose[:3, 3]
+        zc = SILHOUETTE_NEAR
+        d = np.asarray(verts, np.float64) - c
+        pc = np.stack([d @ R[:, 0], d @ R[:, 1], d @ R[:, 2]], axis=1)
+        lo, hi = pc.min(axis=0), pc.max(axis=0)
+        if hi[2] <= 0:
+            return None
+        if lo[2] < zc:
+            # the frustum closer than zc lies in |x| < tan_x zc, |y| < tan_y zc, 0 < z < zc
+            if lo[0] < self._tan_x * zc and hi[0] > -self._tan_x * zc and lo[1] < self._tan_y * zc and hi[1] > -self._tan_y * zc:
+                return "all"
+            if hi[2] <= zc:
+                return None
+            z = pc[:, 2]
+            za, zb = z[edges[:, 0]], z[edges[:, 1]]
+            cross = (za - zc) * (zb - zc) < 0
+            a, b = pc[edges[cross, 0]], pc[edges[cross, 1]]
+            w = ((zc - za[cross]) / (zb[cross] - za[cross]))[:, None]
+            pc = np.concatenate([pc[z >= zc], a + w * (b - a)])
+        fx, fy, cx, cy, s = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2], self.s
+        uv = np.stack([(fx * pc[:, 0] / pc[:, 2] + cx) * s, (fy * pc[:, 1] / pc[:, 2] + cy) * s], axis=1)
+        if np.abs(uv).max() > 2.0**20:
+            return "all"
+        return uv
 
     @staticmethod
-    def _merge(h2, sel, entity, t, ent, prim, bary, fnorm) -> None:
-        """Overwrite the hits of rays ``sel`` where ``h2`` (hits of one dynamic geometry) is nearer."""
-        closer = np.flatnonzero(h2["t_hit"] < t[sel])
+    def _rays(origin: np.ndarray, wd: list[np.ndarray], sel: np.ndarray) -> np.ndarray:
+        rays = np.empty((len(sel), 6), np.float32)
+        rays[:, :3] = origin
+        for i in range(3):
+            rays[:, 3 + i] = wd[i][sel]
+        return rays
+
+    @staticmethod
+    def _merge(hit: dict[str, np.ndarray], sel: np.ndarray, entity_of: np.ndarray, h: _Hits) -> None:
+        """Take the hits of rays ``sel`` from one BVH (geometry id g -> entity ``entity_of[g]``) where nearer."""
+        closer = np.flatnonzero(hit["t_hit"] < h.t[sel])
         idx = sel[closer]
-        t[idx] = h2["t_hit"][closer]
-        ent[idx] = entity
-        prim[idx] = h2["primitive_ids"][closer]
-        bary[idx] = np.take(h2["primitive_uvs"], closer, axis=0)
-        fnorm[idx] = np.take(h2["primitive_normals"], closer, axis=0)
+        h.t[idx] = hit["t_hit"][closer]
+        gid = hit["geometry_ids"][closer]
+        h.ent[idx] = entity_of[0] if len(entity_of) == 1 else entity_of[gid]
+        h.prim[idx] = hit["primitive_ids"][closer]
+        h.bary[idx] = np.take(hit["primitive_uvs"], closer, axis=0)
+        nrm = np.take(hit["primitive_normals"], closer, axis=0)
+        for i in range(3):
+            h.normal[i][idx] = nrm[:, i]
+        h.axis[idx] = -1
 
     def _all_rays(self) -> np.ndarray:
         return np.arange(self.Hr * self.Wr)
 
-    def _silhouette_rays(self, parts: np.ndarray, edges: np.ndarray, cam_pose: np.ndarray) -> np.ndarray | None:
-        """Sorted indices of the render-grid rays that can hit any of the convex ``parts`` (P,V,3, room frame).
+    def _silhouette_rays(self, parts: list[np.ndarray], edges: list[np.ndarray], cam_pose: np.ndarray) -> np.ndarray | None:
+        """Sorted indices of the render-grid rays that can hit any of the convex ``parts`` ((V,3) vertices, room frame).
 
         Each part's silhouette is the convex hull of its projected vertices in front of the plane
-        ``z = SILHOUETTE_NEAR`` (camera frame) and of the points where its ``edges`` (E,2, vertex pairs) cross
-        that plane; it is filled into a mask, dilated by ``SILHOUETTE_MARGIN`` pixels. A part whose bounding
-        box reaches into the frustum closer than that plane falls back to every ray.
+        ``z = SILHOUETTE_NEAR`` (camera frame) and of the points where its ``edges`` (E,2 vertex pairs; every
+        edge of its hull) cross that plane; it is filled into a mask, dilated by ``SILHOUETTE_MARGIN`` pixels.
+        A part that reaches into the view frustum closer than that plane makes every ray a candidate.
         """
-        R, c = cam_pose[:3, :3], cam_pose[:3, 3]
-        d = parts - c
-        pc = np.stack([d @ R[:, 0], d @ R[:, 1], d @ R[:, 2]], axis=-1)  # (P,V,3) camera frame
-        zc = SILHOUETTE_NEAR
-        z = pc[..., 2]
-        lo, hi = pc.min(axis=1), pc.max(axis=1)
-        near = lo[:, 2] < zc
-        # the frustum closer than zc lies in |x| < tan_x zc, |y| < tan_y zc, 0 < z < zc
-        reach = near & (hi[:, 2] > 0) & (lo[:, 0] < self._tan_x * zc) & (hi[:, 0] > -self._tan_x * zc) & (lo[:, 1] < self._tan_y * zc) & (hi[:, 1] > -self._tan_y * zc)
-        if reach.any():
-            return self._all_rays()
         mask = self._mask
         mask[:] = 0
-        fx, fy, cx, cy, s = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2], self.s
-        limit = 2.0**20
         drawn = False
-        for p in range(len(pc)):
-            if hi[p, 2] <= zc:
+        m = SILHOUETTE_MARGIN
+        for verts, edg in zip(parts, edges):
+            uv = self._project_clipped(verts, edg, cam_pose)
+            if uv is None:
                 continue
-            pts = pc[p]
-            if near[p]:
-                za, zb = z[p, edges[:, 0]], z[p, edges[:, 1]]
-                cross = (za - zc) * (zb - zc) < 0
-                a, b = pts[edges[cross, 0]], pts[edges[cross, 1]]
-                w = ((zc - za[cross]) / (zb[cross] - za[cross]))[:, None]
-                pts = np.concatenate([pts[z[p] >= zc], a + w * (b - a)])
-            uv = np.stack([(fx * pts[:, 0] / pts[:, 2] + cx) * s, (fy * pts[:, 1] / pts[:, 2] + cy) * s], axis=1)
-            if (uv.max(axis=0) < -SILHOUETTE_MARGIN).any() or uv[:, 0].min() > self.Wr + SILHOUETTE_MARGIN or uv[:, 1].min() > self.Hr + SILHOUETTE_MARGIN:
-                continue
-            if np.abs(uv).max() > limit:
+            if isinstance(uv, str):
                 return self._all_rays()
+            umin, vmin = uv.min(axis=0)
+            umax, vmax = uv.max(axis=0)
+            if umax < -m or vmax < -m or umin > self.Wr + m or vmin > self.Hr + m:
+                continue
             hull = cv2.convexHull(np.round(uv * 16).astype(np.int32))
             cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
             drawn = True
         if not drawn:
             return None
-        k = 2 * SILHOUETTE_MARGIN + 1
-        mask = cv2.dilate(mask, np.ones((k, k), np.uint8))
-        return np.flatnonzero(mask)
+        k = 2 * m + 1
+        return np.flatnonzero(cv2.dilate(mask, np.ones((k, k), np.uint8)))
 
-    def _shade(self, t, ent, prim, bary, fnorm, ents, arm_part, wd, origin) -> Frame:
+    def _shade(self, h: _Hits, ents, arm_part, wd, origin) -> Frame:
+        t, ent, prim = h.t, h.ent, h.prim
         n = len(t)
         valid = np.isfinite(t)
         n_ent = self.n_surf + len(ents)
         ent[~valid] = n_ent
         # room parts, in pixel order over the whole grid (other pixels are overwritten below):
-        # planar texture mapping along the two axes of each face
+        # planar texture mapping along the two axes orthogonal to each face's normal axis
         is_surf = ent < self.n_surf
         es = np.where(is_surf, ent, 0)
-        fp = np.take(self.surf_face_off, es) + np.where(is_surf, prim, 0)
+        axis = h.axis
+        if self.meshed_surfaces:
+            meshed = is_surf & (axis < 0)
+            fp = np.take(self.surf_face_off, es) + np.where(meshed, prim, 0)
+            axis = np.where(meshed, np.take(self.surf_dom, fp), axis)
         tt = np.where(valid, t, np.float32(0))
         px = origin[0] + tt * wd[0]
         py = origin[1] + tt * wd[1]
         pz = origin[2] + tt * wd[2]
-        c0 = np.where(np.take(self.surf_ax0_z, fp), pz, px)
-        c1 = np.where(np.take(self.surf_ax1_z, fp), pz, py)
+        c0 = np.where(axis == 0, pz, px)
+        c1 = np.where(axis == 1, pz, py)
         S = np.take(self.surf_S, es)
         k = np.take(self.surf_k, es)
         col = (c0 * k).astype(np.int32) % S
         row = (c1 * k).astype(np.int32) % S
         albedo = np.take(self.surf_atlas, np.take(self.surf_tex_off, es) + row.astype(np.int64) * S + col, axis=0)
-        normal = fnorm
+        nx, ny, nz = h.normal
         inst = np.zeros(n, np.uint8)
         shiny = np.zeros(n, bool)
         other = np.flatnonzero(valid & ~is_surf)
@@ -396,7 +543,8 @@ class Renderer:
                 m = other[order[lo:hi]]
                 if kind == "object":
                     od = self.objects[idx]
-                    albedo[m], normal[m] = od.shade(prim[m], np.take(bary, m, axis=0), rot)
+                    albedo[m], nrm = od.shade(prim[m], np.take(h.bary, m, axis=0), rot)
+                    nx[m], ny[m], nz[m] = nrm[:, 0], nrm[:, 1], nrm[:, 2]
                     inst[m] = idx + 1
                     if od.shiny:
                         shiny[m] = True
@@ -405,7 +553,6 @@ class Renderer:
                     albedo[m] = np.where((part == SKIN)[:, None], self.skin[None], self.sleeve[None])
                     inst[m] = ARM_ID
         # normals face the camera
-        nx, ny, nz = (np.ascontiguousarray(normal[:, i]) for i in range(3))
         il = self.inv_len
         facing = (nx * wd[0] + ny * wd[1] + nz * wd[2]) * il
         sign = np.where(facing > 0, np.float32(-1), np.float32(1))

@@ -1,7 +1,8 @@
 """Worker processes for the generator: an ordered, bounded parallel map over a list of tasks.
 
 Each worker is a ``spawn``-ed process (safe beside threads in the parent, unlike ``fork``) that builds its
-state once with ``init(init_arg)`` and then answers tasks with ``work(state, task)``. The results come
+state once with ``init(init_arg)`` (``init_arg`` is sent when the caller has it, so the processes can boot
+meanwhile) and then answers tasks with ``work(state, task)``. The results come
 back in task order. At most ``ahead`` tasks per worker are in flight, so memory stays bounded by a few
 results however long the task list is. A thread in the parent drains the result pipes, so a worker never
 waits for the consumer to finish writing a result before it can send the next one.
@@ -30,9 +31,14 @@ class WorkerError(RuntimeError):
     """A worker process failed or died."""
 
 
-def _worker_main(tasks: Connection, results: Connection, init: Callable[[Any], Any], init_arg: Any, work: Callable[[Any, Any], Any]) -> None:
+def _worker_main(tasks: Connection, results: Connection, init: Callable[[Any], Any], work: Callable[[Any, Any], Any]) -> None:
     try:
-        state = init(init_arg)
+        msg = tasks.recv()  # the argument of init comes first
+        if msg is None:
+            return
+        state = init(msg)
+    except (EOFError, OSError):
+        return
     except BaseException:
         results.send(("error", -1, traceback.format_exc()))
         return
@@ -53,11 +59,11 @@ def _worker_main(tasks: Connection, results: Connection, init: Callable[[Any], A
 
 
 class _Worker:
-    def __init__(self, ctx, i: int, init, init_arg, work) -> None:
+    def __init__(self, ctx, i: int, init, work) -> None:
         task_r, self.tasks = ctx.Pipe(duplex=False)
         self.results, result_w = ctx.Pipe(duplex=False)
         self.name = f"pickscan-synth-{i}"
-        self.proc = ctx.Process(target=_worker_main, args=(task_r, result_w, init, init_arg, work), name=self.name, daemon=True)
+        self.proc = ctx.Process(target=_worker_main, args=(task_r, result_w, init, work), name=self.name, daemon=True)
         self.proc.start()
         task_r.close()
         result_w.close()
@@ -65,31 +71,75 @@ class _Worker:
         self.alive = True
 
 
-def ordered_map(init: Callable[[Any], Any], init_arg: Any, work: Callable[[Any, Any], Any], tasks: Sequence[Any], workers: int, ahead: int = 2) -> Iterator[Any]:
-    """Yield ``work(state, task)`` for every task, in order, computed by ``workers`` processes.
+class OrderedMap:
+    """``work(state, task)`` for every task, in order, computed by ``workers`` processes; iterate once.
 
-    Raises:
-        WorkerError: a worker raised (its traceback is in the message) or died.
+    The processes start (and import what they need) at construction, so they boot while the caller
+    prepares ``init_arg`` and the tasks; :meth:`start` hands those over. :meth:`close` (or leaving a
+    ``with`` block) stops them. Iterating raises :class:`WorkerError` if a worker raised (its traceback
+    is in the message) or died.
     """
-    ctx = multiprocessing.get_context("spawn")
-    pool = [_Worker(ctx, i, init, init_arg, work) for i in range(max(1, int(workers)))]
-    lock = threading.Condition()
-    done: dict[int, Any] = {}
-    failure: list[str] = []
-    stop = threading.Event()
-    next_task = 0
 
-    def receive() -> None:
-        by_conn = {w.results: w for w in pool}
-        by_sentinel = {w.proc.sentinel: w for w in pool}
-        while not stop.is_set():
-            live = [w for w in pool if w.alive]
+    def __init__(self, init: Callable[[Any], Any], work: Callable[[Any, Any], Any], workers: int, ahead: int = 2) -> None:
+        self.tasks: list[Any] = []
+        self.ahead = max(1, int(ahead))
+        ctx = multiprocessing.get_context("spawn")
+        self.pool: list[_Worker] = []
+        self._lock = threading.Condition()
+        self._done: dict[int, Any] = {}
+        self._failure: list[str] = []
+        self._stop = threading.Event()
+        self._next_task = 0
+        self._consumed = 0
+        self._closed = False
+        try:
+            for i in range(max(1, int(workers))):
+                self.pool.append(_Worker(ctx, i, init, work))
+        except BaseException:
+            self.close()
+            raise
+        self._receiver = threading.Thread(target=self._receive, name="pickscan-synth-results", daemon=True)
+        self._receiver.start()
+        self._started = False
+
+    def start(self, init_arg: Any, tasks: Sequence[Any]) -> OrderedMap:
+        """Send ``init_arg`` to every worker and queue ``tasks``; returns self, to iterate."""
+        if self._started:
+            raise RuntimeError("an OrderedMap runs once")
+        self._started = True
+        self.tasks = list(tasks)
+        with self._lock:
+            for w in self.pool:
+                if w.alive:
+                    w.tasks.send(init_arg)
+            self._feed()
+        return self
+
+    def __enter__(self) -> OrderedMap:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _fail(self, message: str) -> None:
+        with self._lock:
+            self._failure.append(message)
+            self._lock.notify_all()
+
+    def _receive(self) -> None:
+        by_conn = {w.results: w for w in self.pool}
+        by_sentinel = {w.proc.sentinel: w for w in self.pool}
+        while not self._stop.is_set():
+            live = [w for w in self.pool if w.alive]
             if not live:
                 return
-            ready = wait([w.results for w in live] + [w.proc.sentinel for w in live], timeout=0.5)
+            try:
+                ready = wait([w.results for w in live] + [w.proc.sentinel for w in live], timeout=0.5)
+            except OSError:
+                return  # closed under us
             for obj in ready:
                 w = by_conn.get(obj)
-                if w is None:  # a sentinel: the process ended; read what it sent before, if anything
+                if w is None:  # a sentinel: the process ended
                     w = by_sentinel[obj]
                     if not w.alive:
                         continue
@@ -98,72 +148,78 @@ def ordered_map(init: Callable[[Any], Any], init_arg: Any, work: Callable[[Any, 
                     except OSError:
                         pending = False
                     if pending:
-                        continue  # its last message is handled through its pipe
+                        continue  # what it sent last is read through its pipe first
                     w.alive = False
-                    with lock:
-                        if w.in_flight or not stop.is_set():
-                            failure.append(f"worker process {w.name} exited unexpectedly (exit code {w.proc.exitcode}); a script that calls the generator must guard its entry point with `if __name__ == '__main__':`, or use one worker")
-                        lock.notify_all()
+                    if not self._stop.is_set():
+                        self._fail(f"worker process {w.name} exited unexpectedly (exit code {w.proc.exitcode}); a script that runs the generator "
+                                   "must guard its entry point with `if __name__ == '__main__':` (or use one worker)")
                     continue
                 try:
                     kind, idx, payload = w.results.recv()
                 except (EOFError, OSError):
                     w.alive = False
-                    with lock:
-                        failure.append(f"worker process {w.name} closed its pipe unexpectedly (exit code {w.proc.exitcode})")
-                        lock.notify_all()
+                    if not self._stop.is_set():
+                        self._fail(f"worker process {w.name} closed its pipe unexpectedly (exit code {w.proc.exitcode})")
                     continue
-                with lock:
-                    if kind == "ok":
-                        done[idx] = payload
+                if kind == "ok":
+                    with self._lock:
+                        self._done[idx] = payload
                         w.in_flight -= 1
-                    else:
-                        w.alive = False
-                        what = "failed while starting" if idx < 0 else f"failed on task {idx}"
-                        failure.append(f"worker process {w.name} {what}:\n{payload}")
-                    lock.notify_all()
+                        self._lock.notify_all()
+                else:
+                    w.alive = False
+                    what = "failed while starting" if idx < 0 else f"failed on task {idx}"
+                    self._fail(f"worker process {w.name} {what}:\n{payload}")
 
-    def feed() -> None:
-        nonlocal next_task
-        while next_task < len(tasks) and next_task - consumed < len(pool) * ahead:
-            w = min((w for w in pool if w.alive), key=lambda w: w.in_flight, default=None)
-            if w is None or w.in_flight >= ahead:
+    def _feed(self) -> None:
+        """Send tasks to the least busy workers (caller holds the lock)."""
+        while self._next_task < len(self.tasks) and self._next_task - self._consumed < len(self.pool) * self.ahead:
+            w = min((w for w in self.pool if w.alive), key=lambda w: w.in_flight, default=None)
+            if w is None or w.in_flight >= self.ahead:
                 return
             w.in_flight += 1
-            w.tasks.send((next_task, tasks[next_task]))
-            next_task += 1
+            w.tasks.send((self._next_task, self.tasks[self._next_task]))
+            self._next_task += 1
 
-    consumed = 0
-    receiver = threading.Thread(target=receive, name="pickscan-synth-results", daemon=True)
-    receiver.start()
-    try:
-        while consumed < len(tasks):
-            with lock:
-                feed()
-                while consumed not in done and not failure:
-                    lock.wait(timeout=1.0)
-                if failure:
-                    raise WorkerError(failure[0])
-                out = done.pop(consumed)
-                consumed += 1
-                feed()
-            yield out
-    finally:
-        stop.set()
-        for w in pool:
+    def __iter__(self) -> Iterator[Any]:
+        if not self._started:
+            raise RuntimeError("call start() first")
+        try:
+            while self._consumed < len(self.tasks):
+                with self._lock:
+                    while self._consumed not in self._done and not self._failure:
+                        self._lock.wait(timeout=1.0)
+                    if self._failure:
+                        raise WorkerError(self._failure[0])
+                    out = self._done.pop(self._consumed)
+                    self._consumed += 1
+                    self._feed()
+                yield out
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Stop and reap every worker (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        finished = self._started and not self._failure and self._consumed == len(self.tasks)
+        for w in self.pool:
             try:
                 w.tasks.send(None)
             except (OSError, ValueError):
                 pass
-        for w in pool:
-            w.proc.join(timeout=10 if not failure and consumed == len(tasks) else 0.5)
+        for w in self.pool:
+            w.proc.join(timeout=10 if finished else 0.2)
             if w.proc.is_alive():
                 w.proc.terminate()
                 w.proc.join(timeout=5)
             if w.proc.is_alive():
                 w.proc.kill()
                 w.proc.join()
-        receiver.join(timeout=5)
-        for w in pool:
+        if getattr(self, "_receiver", None) is not None:
+            self._receiver.join(timeout=5)
+        for w in self.pool:
             for c in (w.tasks, w.results):
                 c.close()
