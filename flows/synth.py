@@ -17,11 +17,13 @@ def synth(
     frames: Annotated[Optional[int], typer.Option("--frames", min=1, help="Stop after this many frames (a shortened capture).")] = None,
     duration: Annotated[Optional[float], typer.Option("--duration", min=0.1, help="Stop after this many seconds of capture.")] = None,
     static_s: Annotated[Optional[float], typer.Option("--static-s", min=1.0, help="Override the static phase length, seconds.")] = None,
+    workers: Annotated[Optional[int], typer.Option("--workers", min=1, help="Rendering processes (default: one per core, at most 8, or 1 for a small capture; 1 = in this process). The output does not depend on it.")] = None,
 ) -> None:
     """Render a synthetic RGB-D capture of objects handled on a table, with full ground truth."""
     from pickscan_tasks.synth.config import load_scene
     from pickscan_tasks.synth.config import preset as load_preset
     from pickscan_tasks.synth.generate import generate
+    from pickscan_tasks.synth.workers import WorkerError
     from storage.errors import ScanInputError
 
     try:
@@ -39,10 +41,13 @@ def synth(
         def report(done: int, total: int) -> None:
             print(f"\rrendered {done}/{total} frames", end="", file=sys.stderr, flush=True)
 
-        result = generate(cfg, out, progress=report)
+        result = generate(cfg, out, progress=report, workers=workers)
     except ScanInputError as exc:
         print(f"error: {exc}", file=sys.stderr)
         raise typer.Exit(2) from None
+    except WorkerError as exc:
+        print(f"\nerror: {exc}", file=sys.stderr)
+        raise typer.Exit(1) from None
     print("", file=sys.stderr)
     print(
         f"wrote {result.out}: {result.num_frames} frames at {cfg.fps:g} fps, arm from frame {result.static_end_frame}, "

@@ -336,6 +336,29 @@ def _decode_lzfse_image(data: bytes, dtype, info: CaptureInfo, where: str, frame
     return np.frombuffer(raw, dtype=np.dtype(dtype).newbyteorder("<")).reshape(info.height, info.width).astype(dtype)
 
 
+@dataclass(frozen=True)
+class EncodedFrame:
+    """One frame's archive entries: ``rgbd/i.jpg``, ``rgbd/i.depth`` and (optional) ``rgbd/i.conf`` bytes."""
+
+    jpg: bytes
+    depth: bytes
+    conf: bytes | None
+    rgb_shape: tuple[int, ...]
+    depth_shape: tuple[int, ...]
+
+
+def encode_frame(rgb: np.ndarray, depth: np.ndarray, confidence: np.ndarray | None, jpeg_quality: int) -> EncodedFrame:
+    """Encode a frame's payloads: (h,w,3) uint8 RGB -> JPEG, float32 depth and uint8 confidence -> LZFSE.
+
+    Sending these bytes from a worker process costs about a twentieth of sending the raw images.
+    """
+    ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    conf = None if confidence is None else liblzfse.compress(np.ascontiguousarray(confidence, dtype=np.uint8).tobytes())
+    return EncodedFrame(jpg.tobytes(), liblzfse.compress(np.ascontiguousarray(depth, dtype="<f4").tobytes()), conf, tuple(rgb.shape), tuple(depth.shape))
+
+
 class Record3DWriter:
     """Writes a ``.r3d`` archive frame by frame; the metadata is written on :meth:`close`.
 
@@ -369,17 +392,19 @@ class Record3DWriter:
             timestamp: seconds.
             confidence: (dh,dw) uint8 0/1/2, or None for a capture without confidence.
         """
+        self.add_encoded_frame(encode_frame(rgb, depth, confidence, self.jpeg_quality), pose_cv, timestamp)
+
+    def add_encoded_frame(self, frame: EncodedFrame, pose_cv: np.ndarray, timestamp: float) -> None:
+        """Append a frame already encoded by :func:`encode_frame` (for example in a worker process)."""
         i = len(self._poses)
         w, h = self.rgb_size
         dw, dh = self.depth_size
-        if rgb.shape != (h, w, 3) or depth.shape != (dh, dw):
-            raise ValueError(f"frame {i}: rgb {rgb.shape} / depth {depth.shape} do not match {(h, w, 3)} / {(dh, dw)}")
-        ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-        assert ok
-        self._write(f"rgbd/{i}.jpg", jpg.tobytes())
-        self._write(f"rgbd/{i}.depth", liblzfse.compress(np.ascontiguousarray(depth, dtype="<f4").tobytes()))
-        if confidence is not None:
-            self._write(f"rgbd/{i}.conf", liblzfse.compress(np.ascontiguousarray(confidence, dtype=np.uint8).tobytes()))
+        if frame.rgb_shape != (h, w, 3) or frame.depth_shape != (dh, dw):
+            raise ValueError(f"frame {i}: rgb {frame.rgb_shape} / depth {frame.depth_shape} do not match {(h, w, 3)} / {(dh, dw)}")
+        self._write(f"rgbd/{i}.jpg", frame.jpg)
+        self._write(f"rgbd/{i}.depth", frame.depth)
+        if frame.conf is not None:
+            self._write(f"rgbd/{i}.conf", frame.conf)
         quat, trans = quaternions_from_poses(np.asarray(pose_cv) @ OPENGL_TO_OPENCV_CAMERA)
         self._poses.append([*quat[0].tolist(), *trans[0].tolist()])
         self._stamps.append(float(timestamp))

@@ -103,6 +103,10 @@ class SceneConfig(_Model):
     arm: ArmConfig = ArmConfig()
     """Arm appearance."""
 
+    mesh_up: Literal["+x", "-x", "+y", "-y", "+z", "-z"] = "+z"
+    """Axis of the mesh files that points up when an object stands as in use (the YCB scans: ``+z``; glTF's
+    own convention would be ``+y``). Objects rest in the stable pose closest to it."""
+
     shiny: list[str] | None = None
     """Objects with a shiny surface (LiDAR dropouts, specular highlights). Default: names containing ``can``."""
 
@@ -175,6 +179,12 @@ class SceneConfig(_Model):
         if w < dw or h < dh:
             raise ValueError("rgb_size must be at least depth_size")
         return self
+
+    def mesh_up_vector(self) -> np.ndarray:
+        """(3,) unit vector of :attr:`mesh_up` in the mesh frame."""
+        v = np.zeros(3)
+        v["xyz".index(self.mesh_up[1])] = 1.0 if self.mesh_up[0] == "+" else -1.0
+        return v
 
     def is_shiny(self, name: str) -> bool:
         """Whether ``name`` has a shiny (specular) surface."""

@@ -34,13 +34,13 @@ from pickscan_tasks.synth.arm import Script, plan_script
 from pickscan_tasks.synth.config import SceneConfig
 from pickscan_tasks.synth.render import ARM_ID, Renderer
 from pickscan_tasks.synth.scene import SceneObject, Surface, build_room, load_objects, place_objects
-from pickscan_tasks.synth.r3d_frames import EncodedFrame, EncodedRecord3DWriter, encode_frame
 from pickscan_tasks.synth.sensor import RGBSensor, imu_samples, lidar_depth, vio_poses
 from pickscan_tasks.synth.workers import OrderedMap
 from storage.geometry import invert_rigid, scale_intrinsics
 from storage.ground_truth import GroundTruthWriter
 from storage.imu import write_imu_csv
 from storage.mesh_io import write_glb
+from storage.record3d import EncodedFrame, Record3DWriter, encode_frame
 from storage.store import replace_directory
 
 LUMA = np.array([0.2126, 0.7152, 0.0722], np.float32)
@@ -139,13 +139,18 @@ def _preview_frames(T: int, static_end: int, interactions: list[tuple[int, int]]
     return sorted(picks)[:PREVIEW_MOMENTS]
 
 
-def default_workers() -> int:
-    """Worker processes used by default: one per available core, at most 8 (1 = render in this process)."""
+#: Below this many rays in all (frames x render-grid pixels), starting worker processes costs more than it saves.
+SMALL_JOB_RAYS = 30_000_000
+
+
+def default_workers(rays: float = float("inf")) -> int:
+    """Worker processes used by default: one per available core, at most 8; 1 (render in this process)
+    for a job of fewer than :data:`SMALL_JOB_RAYS` rays."""
     try:
         n = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         n = os.cpu_count() or 1
-    return max(1, min(8, n))
+    return 1 if rays < SMALL_JOB_RAYS else max(1, min(8, n))
 
 
 def generate(cfg: SceneConfig, out: Path, progress: Callable[[int, int], None] | None = None, workers: int | None = None) -> SynthResult:
@@ -166,7 +171,7 @@ def generate(cfg: SceneConfig, out: Path, progress: Callable[[int, int], None] |
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
-        result = _generate_into(cfg, tmp, progress, default_workers() if workers is None else max(1, int(workers)))
+        result = _generate_into(cfg, tmp, progress, workers)
         replace_directory(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -260,7 +265,13 @@ def _render_only(o: SceneObject) -> SceneObject:
     return replace(o, mesh=replace(o.mesh, texture=None))
 
 
-def _generate_into(cfg: SceneConfig, tmp: Path, progress, workers: int = 1) -> SynthResult:
+def _generate_into(cfg: SceneConfig, tmp: Path, progress, workers: int | None) -> SynthResult:
+    if workers is None:
+        # the frame count is known only after planning; the scene's nominal length is a good guess
+        frames = cfg.max_frames if cfg.max_frames is not None else (cfg.static_s + 12.0 * len(cfg.handled) + 1.0) * cfg.fps
+        dw, dh = cfg.depth_size
+        workers = default_workers(frames * dw * dh * cfg.render_scale**2)
+    workers = max(1, int(workers))
     if cfg.max_frames is not None:
         workers = min(workers, -(-cfg.max_frames // cfg.chunk_frames))
     # the workers start first: they boot while this process plans the capture and writes the meshes
@@ -315,7 +326,7 @@ def _generate_with(cfg: SceneConfig, tmp: Path, progress, pool: OrderedMap | Non
         local = _FrameRenderer(job, threads=0)
         rendered = (local.chunk(c0, c1) for c0, c1 in chunks)
     arm_first = T
-    with EncodedRecord3DWriter(tmp / "scan.r3d", K_rgb, (W, H), (dw, dh), fps, jpeg_quality=cfg.jpeg_quality) as writer:
+    with Record3DWriter(tmp / "scan.r3d", K_rgb, (W, H), (dw, dh), fps, jpeg_quality=cfg.jpeg_quality) as writer:
         for res in rendered:
             c0 = res.start
             c1 = c0 + len(res.frames)

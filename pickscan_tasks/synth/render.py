@@ -6,8 +6,8 @@ No display and no GPU. One ray grid serves both outputs: rays go through depth-p
 (ray directions have z = 1 in the camera frame). The full grid is shaded and resampled to the RGB size.
 
 Scenes: room parts that are axis-aligned boxes or rectangles (all of :func:`~pickscan_tasks.synth.scene.build_room`'s)
-are intersected analytically (slab method), for every ray; any other room part goes into the BVH of the
-resting objects (rebuilt only when an object is picked up or put down). The held object has a BVH of its
+are intersected analytically, each face that faces the camera over the rays of its image rectangle; any
+other room part goes into the BVH of the resting objects (rebuilt only when an object is picked up or put down). The held object has a BVH of its
 own in its own frame (built once; the rays are moved into the object frame, which keeps their ``t``), and
 the arm a small per-frame BVH. Each BVH is cast only over the rays inside the silhouettes of what it holds
 (the projected convex hull of each convex part, clipped at a near plane, dilated by 2 render pixels),
@@ -199,10 +199,6 @@ class _AnalyticPart:
             if {(q[b], q[c]) for q in v} == want and np.isclose(area, ext[b] * ext[c], rtol=1e-6):
                 return _AnalyticPart(index, lo, hi, a)
         return None
-
-    def corners(self) -> np.ndarray:
-        lo, hi = self.lo.astype(np.float64), self.hi.astype(np.float64)
-        return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 
     def faces(self) -> list[tuple[int, float, int, np.ndarray, np.ndarray]]:
         """Its faces as axis-aligned rectangles: (normal axis, plane value, outward side +1/-1 or 0 for both, lo, hi)."""

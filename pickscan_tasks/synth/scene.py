@@ -42,6 +42,7 @@ class SceneObject:
         shiny: specular surface (LiDAR dropouts, highlights).
         rest_pose: (4,4) object-to-room pose at rest on the table at the start.
         procedural_texture: whether the look was made up because the file had none.
+        up_axis: (3,) unit vector of the object frame that points up when it stands as in use.
     """
 
     name: str
@@ -52,6 +53,7 @@ class SceneObject:
     shiny: bool
     rest_pose: np.ndarray = field(default_factory=lambda: np.eye(4))
     procedural_texture: bool = False
+    up_axis: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
 
 
 def _name_rng(name: str, seed: int) -> np.random.Generator:
@@ -156,6 +158,7 @@ def load_objects(cfg: SceneConfig) -> list[SceneObject]:
             SceneObject(
                 name=name, mesh=mesh, normals=vertex_normals(mesh.vertices, mesh.faces), albedo_texture=tex,
                 vertex_albedo=vcol if tex is None else None, shiny=cfg.is_shiny(name), procedural_texture=procedural,
+                up_axis=np.array([0.0, 1.0, 0.0]) if src is None else cfg.mesh_up_vector(),
             )
         )
     return objs
@@ -165,11 +168,32 @@ def load_objects(cfg: SceneConfig) -> list[SceneObject]:
 _Z_UP_TO_Y_UP = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=np.float64)  # maps +z to +y
 
 
+#: Stable poses less probable than this (trimesh's estimate for a randomly dropped object) are not used.
+MIN_REST_PROBABILITY = 0.025
+
+
+def choose_rest_pose(transforms: np.ndarray, probs: np.ndarray, up_axis: np.ndarray) -> int:
+    """Index of the resting pose to use among trimesh's stable poses (``transforms`` map onto a z-up plane).
+
+    Objects stand the way people put them down: among the poses at least :data:`MIN_REST_PROBABILITY`
+    probable (all, if none is), the one that brings the mesh's own up axis ``up_axis`` closest to vertical
+    (a mug or bowl opening up, a can or bottle standing, a box on its base); ties go to the more probable.
+    """
+    probs = np.asarray(probs, float)
+    up = np.asarray(transforms)[:, :3, :3] @ np.asarray(up_axis, float)
+    cand = np.flatnonzero(probs >= MIN_REST_PROBABILITY)
+    if not len(cand):
+        cand = np.arange(len(probs))
+    order = np.lexsort((-probs[cand], -np.round(up[cand, 2], 6)))
+    return int(cand[order[0]])
+
+
 def stable_rotation(obj: SceneObject, rng: np.random.Generator, upright_only: bool = False) -> np.ndarray:
     """(3,3) object-to-room rotation of a stable resting pose on a horizontal plane.
 
-    Uses trimesh's stable poses of the convex hull (works for non-watertight scans); picks the most
-    probable one (toy bricks: studs up), then a random yaw about the vertical.
+    Uses trimesh's stable poses of the convex hull (works for non-watertight scans) and picks the one
+    :func:`choose_rest_pose` prefers (toy bricks: their modelled pose, studs up), then a random yaw about
+    the vertical.
     """
     import trimesh
 
@@ -178,7 +202,7 @@ def stable_rotation(obj: SceneObject, rng: np.random.Generator, upright_only: bo
     else:
         tm = trimesh.Trimesh(obj.mesh.vertices, obj.mesh.faces, process=False)
         transforms, probs = tm.convex_hull.compute_stable_poses(n_samples=1, threshold=0.0)
-        best = transforms[int(np.argmax(probs))] if len(transforms) else np.eye(4)
+        best = transforms[choose_rest_pose(transforms, probs, obj.up_axis)] if len(transforms) else np.eye(4)
         rot = _Z_UP_TO_Y_UP @ best[:3, :3]
     yaw = Rotation.from_rotvec([0.0, rng.uniform(0, 2 * np.pi), 0.0]).as_matrix()
     return yaw @ rot

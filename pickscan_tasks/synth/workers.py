@@ -111,7 +111,10 @@ class OrderedMap:
         with self._lock:
             for w in self.pool:
                 if w.alive:
-                    w.tasks.send(init_arg)
+                    try:
+                        w.tasks.send(init_arg)
+                    except OSError:
+                        self._died(w)
             self._feed()
         return self
 
@@ -149,17 +152,12 @@ class OrderedMap:
                         pending = False
                     if pending:
                         continue  # what it sent last is read through its pipe first
-                    w.alive = False
-                    if not self._stop.is_set():
-                        self._fail(f"worker process {w.name} exited unexpectedly (exit code {w.proc.exitcode}); a script that runs the generator "
-                                   "must guard its entry point with `if __name__ == '__main__':` (or use one worker)")
+                    self._died(w)
                     continue
                 try:
                     kind, idx, payload = w.results.recv()
                 except (EOFError, OSError):
-                    w.alive = False
-                    if not self._stop.is_set():
-                        self._fail(f"worker process {w.name} closed its pipe unexpectedly (exit code {w.proc.exitcode})")
+                    self._died(w)
                     continue
                 if kind == "ok":
                     with self._lock:
@@ -171,14 +169,28 @@ class OrderedMap:
                     what = "failed while starting" if idx < 0 else f"failed on task {idx}"
                     self._fail(f"worker process {w.name} {what}:\n{payload}")
 
+    def _died(self, w: _Worker) -> None:
+        if not w.alive:
+            return
+        w.alive = False
+        if self._stop.is_set():
+            return
+        w.proc.join(timeout=2)
+        self._fail(f"worker process {w.name} exited unexpectedly (exit code {w.proc.exitcode}); a script that runs the generator "
+                   "must guard its entry point with `if __name__ == '__main__':` (or use one worker)")
+
     def _feed(self) -> None:
         """Send tasks to the least busy workers (caller holds the lock)."""
         while self._next_task < len(self.tasks) and self._next_task - self._consumed < len(self.pool) * self.ahead:
             w = min((w for w in self.pool if w.alive), key=lambda w: w.in_flight, default=None)
             if w is None or w.in_flight >= self.ahead:
                 return
+            try:
+                w.tasks.send((self._next_task, self.tasks[self._next_task]))
+            except OSError:  # it has just died; the failure is reported as such
+                self._died(w)
+                continue
             w.in_flight += 1
-            w.tasks.send((self._next_task, self.tasks[self._next_task]))
             self._next_task += 1
 
     def __iter__(self) -> Iterator[Any]:
