@@ -162,8 +162,10 @@ class CandidateParams(Section):
     fingertip_band: float = Field(0.10, gt=0, le=1)
     """Fingertips = the arm mask's rows in the top this-fraction of its vertical extent."""
 
-    arm_dilation_px: int = Field(1, ge=0)
-    """The arm mask is dilated by this many pixels before it is removed (its edge pixels are mixed)."""
+    arm_dilation_px: int = Field(3, ge=0)
+    """The arm mask is dilated by this many pixels before it is removed: its fringe of mixed and flying pixels
+    otherwise forms small blobs at the fingertips that keep an interaction open while the hand travels
+    (reference: no dilation)."""
 
     max_fingertip_distance_m: float = Field(0.10, gt=0)
     """The chosen blob's mean distance to the fingertips must be at most this; otherwise the frame has no candidate."""
