@@ -286,9 +286,9 @@ def test_candidate_without_dilation_keeps_row_next_to_arm():
 
 def test_candidate_min_area_is_rounded_fraction_of_image():
     moving, arm, pts = candidate_scene()  # after dilation: object 16 px, far blob 16 px
-    kept = candidate_mask(moving, arm, pts, CandidateParams(min_blob_fraction=16.4 / 400))  # round -> 16
+    kept = candidate_mask(moving, arm, pts, CandidateParams(min_blob_fraction=16.4 / 400, arm_dilation_px=1))  # round -> 16
     assert kept.sum() == 16 and kept[5, 8]
-    dropped = candidate_mask(moving, arm, pts, CandidateParams(min_blob_fraction=16.6 / 400))  # round -> 17
+    dropped = candidate_mask(moving, arm, pts, CandidateParams(min_blob_fraction=16.6 / 400, arm_dilation_px=1))  # round -> 17
     assert not dropped.any()
 
 
