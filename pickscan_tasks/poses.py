@@ -31,10 +31,6 @@ def estimate_normals(points: np.ndarray, k: int = 12) -> np.ndarray:
     return vecs[:, :, 0].astype(np.float32)
 
 
-def _skew_cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.cross(a, b)
-
-
 def icp_point_to_plane(
     source: np.ndarray,
     target_tree: cKDTree,
@@ -60,7 +56,7 @@ def icp_point_to_plane(
         p, q, n = p[ok], target_points[idx[ok]], target_normals[idx[ok]]
         r = ((p - q) * n).sum(axis=1)
         w = np.where(np.abs(r) <= HUBER_M, 1.0, HUBER_M / np.maximum(np.abs(r), 1e-12))
-        J = np.concatenate([_skew_cross(p, n), n], axis=1)  # d r / d (omega, t) for a left perturbation
+        J = np.concatenate([np.cross(p, n), n], axis=1)  # d r / d (omega, t) for a left perturbation
         A = (J * w[:, None]).T @ J
         b = -(J * w[:, None]).T @ r
         try:
