@@ -252,17 +252,18 @@ _PAPER_TURNS = SceneConfig.model_fields["turns"].default
 #: Built-in scenes. Paper-like ones: 4-5 objects, 3 handled, 60-90 s at 60 fps, 10-30 s static phase.
 PRESETS: dict[str, dict] = {
     "paper-1": dict(
-        seed=1, fps=60, static_s=15,
+        seed=1, fps=60, static_s=10,
         table_objects=["003_cracker_box", "025_mug", "011_banana", "061_foam_brick", "006_mustard_bottle"],
         handled=["025_mug", "006_mustard_bottle", "061_foam_brick"], layout="random", put_down="elsewhere",
     ),
     "paper-2": dict(
-        seed=2, fps=60, static_s=22,
+        seed=2, fps=60, static_s=14,
         table_objects=["004_sugar_box", "005_tomato_soup_can", "024_bowl", "037_scissors", "010_potted_meat_can"],
         handled=["005_tomato_soup_can", "024_bowl", "004_sugar_box"], layout="random", put_down="same",
+        turns=[("yaw", 90), ("tilt", 90), ("tilt", -90), ("tilt", -90), ("tilt", 90)],
     ),
     "paper-3": dict(
-        seed=3, fps=60, static_s=28,
+        seed=3, fps=60, static_s=18,
         table_objects=["002_master_chef_can", "008_pudding_box", "007_tuna_fish_can", "011_banana"],
         handled=["008_pudding_box", "011_banana", "007_tuna_fish_can"], layout="random", put_down="elsewhere",
         turns=[("yaw", 90), ("tilt", 90), ("tilt", -90), ("tilt", -90), ("tilt", 90), ("yaw", 90)],
