@@ -39,6 +39,21 @@ def prefect_server():
             os.environ.pop("PREFECT_API_URL", None)
 
 
+@pytest.fixture(scope="session")
+def tiny_cfg():
+    from pickscan_tasks.synth.config import preset
+
+    return preset("tiny")
+
+
+@pytest.fixture(scope="session")
+def tiny_scan(tmp_path_factory, tiny_cfg):
+    """The ``tiny`` synthetic capture with ground truth, generated once per session (two render workers)."""
+    from pickscan_tasks.synth.generate import generate
+
+    return generate(tiny_cfg, tmp_path_factory.mktemp("synth") / "tiny", workers=2)
+
+
 @pytest.fixture
 def small_r3d(tmp_path) -> Path:
     """A 6-frame capture: 96x128 JPEG RGB, 24x32 depth, with confidence."""

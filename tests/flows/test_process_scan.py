@@ -12,7 +12,8 @@ from storage.store import ScanStore
 from tests.flows.test_cli import run_cli
 
 
-def test_run_discovers_the_handled_object_and_caches_every_step(prefect_server, tiny_capture, tmp_path):
+def test_run_discovers_the_handled_object_and_caches_every_step(prefect_server, tiny_scan, tmp_path):
+    tiny_capture = tiny_scan.out
     gt = GroundTruth.open(tiny_capture / "gt.zarr")
     out = tmp_path / "run"
     done = run_cli("run", tiny_capture / "scan.r3d", "--out", out, "--until", "discovery")
@@ -23,7 +24,7 @@ def test_run_discovers_the_handled_object_and_caches_every_step(prefect_server, 
     (k, contact, release), = gt.interactions.tolist()  # tiny: one object handled once
     found = discovery["interactions"]
     assert len(found) == 1
-    assert temporal_iou((found[0]["start"], found[0]["end"]), (contact, release)) >= 0.5  # measured 0.78
+    assert temporal_iou((found[0]["start"], found[0]["end"]), (contact, release)) >= 0.5  # measured 0.74 (frames 59-116 of 48-125)
     assert found[0]["start"] <= found[0]["best_frame"] <= found[0]["end"]
     store = ScanStore.open(out / "scan.zarr", mode="r")
     for group, name, dtype in [("arm", "mask", "bool"), ("candidates", "mask", "bool"), ("moving", "distance", "float16")]:
