@@ -10,7 +10,6 @@ handful of array gathers and no tree search.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 import torch
@@ -21,21 +20,12 @@ from scipy.spatial import cKDTree
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
 from pickscan_tasks.config import InitialCloudParams
 from storage.errors import ScanInputError
+from storage.geometry import unit_rays
 from storage.store import ScanStore
 
 _KEY_BITS = 21
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
 _FACE_OFFSETS = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.int64)
-
-
-@lru_cache(maxsize=8)
-def _unit_rays(K_bytes: bytes, h: int, w: int) -> np.ndarray:
-    """(h*w, 3) float32 camera-frame rays with z = 1 for every pixel centre (u, v)."""
-    K = np.frombuffer(K_bytes, np.float64).reshape(3, 3)
-    u = (np.arange(w, dtype=np.float64) - K[0, 2]) / K[0, 0]
-    v = (np.arange(h, dtype=np.float64) - K[1, 2]) / K[1, 1]
-    rays = np.stack([np.broadcast_to(u[None, :], (h, w)), np.broadcast_to(v[:, None], (h, w)), np.ones((h, w))], axis=-1)
-    return np.ascontiguousarray(rays.reshape(-1, 3), np.float32)
 
 
 def world_points(depth: np.ndarray, K: np.ndarray, pose: np.ndarray, depth_trunc: float) -> np.ndarray:
@@ -51,7 +41,7 @@ def world_points(depth: np.ndarray, K: np.ndarray, pose: np.ndarray, depth_trunc
         (h,w,3) float32 world points.
     """
     h, w = depth.shape
-    rays = _unit_rays(np.ascontiguousarray(K, np.float64).tobytes(), h, w) @ pose[:3, :3].T.astype(np.float32)
+    rays = unit_rays(K, h, w) @ pose[:3, :3].T.astype(np.float32)
     z = np.where(depth <= depth_trunc, depth, np.nan).astype(np.float32).reshape(-1, 1)
     return (rays * z + pose[:3, 3].astype(np.float32)).reshape(h, w, 3)
 

@@ -7,6 +7,8 @@ pixel ``(u, v)`` = (column, row) with integer pixel centres.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -107,6 +109,26 @@ def project_points(K: np.ndarray, world_to_camera: np.ndarray, points: np.ndarra
     return np.stack([u, v], axis=1)
 
 
+@lru_cache(maxsize=8)
+def _unit_rays_cached(K_bytes: bytes, h: int, w: int) -> np.ndarray:
+    K = np.frombuffer(K_bytes, np.float64).reshape(3, 3)
+    u = (np.arange(w, dtype=np.float64) - K[0, 2]) / K[0, 0]
+    v = (np.arange(h, dtype=np.float64) - K[1, 2]) / K[1, 1]
+    rays = np.stack([np.broadcast_to(u[None, :], (h, w)), np.broadcast_to(v[:, None], (h, w)), np.ones((h, w))], axis=-1)
+    rays = np.ascontiguousarray(rays.reshape(-1, 3), np.float32)
+    rays.setflags(write=False)
+    return rays
+
+
+def unit_rays(K: np.ndarray, h: int, w: int) -> np.ndarray:
+    """(h*w, 3) float32 camera-frame rays with z = 1 through every pixel centre (u, v), row-major (cached).
+
+    Args:
+        K: (3,3) intrinsics (zero skew).
+    """
+    return _unit_rays_cached(np.ascontiguousarray(K, np.float64).tobytes(), h, w)
+
+
 def backproject_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Back-project a depth image to camera-frame points.
 
@@ -118,12 +140,7 @@ def backproject_depth(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
         (h,w,3) float32 points in the camera frame (OpenCV axes); NaN where depth is NaN.
     """
     h, w = depth.shape
-    u = np.arange(w, dtype=np.float32)[None, :]
-    v = np.arange(h, dtype=np.float32)[:, None]
-    z = depth.astype(np.float32)
-    x = (u - np.float32(K[0, 2])) / np.float32(K[0, 0]) * z
-    y = (v - np.float32(K[1, 2])) / np.float32(K[1, 1]) * z
-    return np.stack([x, y, z], axis=-1)
+    return (unit_rays(K, h, w) * depth.astype(np.float32).reshape(-1, 1)).reshape(h, w, 3)
 
 
 def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
