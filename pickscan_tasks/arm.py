@@ -120,6 +120,9 @@ def border_components(mask: np.ndarray, min_area: int) -> np.ndarray:
 PERSISTENCE_S = 0.5
 PERSISTENCE_FRAMES = 4
 
+#: Share of the scene colour samples given to static objects the initial cloud missed.
+OBJECT_SHARE = 0.2
+
 #: Rate (frames per second) at which the learning window is sampled.
 LEARN_FPS = 10.0
 
@@ -249,6 +252,7 @@ def learn_colour_model(
     arm_learn: np.ndarray,
     rgb_scene: np.ndarray,
     bins: int,
+    objects_rgb: np.ndarray | None = None,
     max_pixels: int = 400_000,
     seed: int = 0,
 ) -> ColourModel:
@@ -259,15 +263,24 @@ def learn_colour_model(
         arm_learn: (n,h,w) bool: their border-connected in-front-of-the-scene pixels (the arm).
         rgb_scene: (m,h,w,3) static-phase frames (the scene, objects included).
         bins: levels per chroma channel.
+        objects_rgb: (N,3) pixels of static things in front of the scene (objects the cloud missed); they make
+            up :data:`OBJECT_SHARE` of the scene samples, since a table's thousands of pixels would otherwise
+            drown the colours of the few objects the hand will hold.
         max_pixels: random subsample size per class (seeded).
     """
     rng = np.random.default_rng(seed)
+
+    def sample(px: np.ndarray, n: int) -> np.ndarray:
+        return px[rng.choice(len(px), n, replace=len(px) < n)] if len(px) and n else px[:0]
+
     arm_px = rgb_learn[arm_learn]
     scene_px = np.concatenate([rgb_scene.reshape(-1, 3), rgb_learn[~arm_learn]])
-    if len(arm_px) > max_pixels:
-        arm_px = arm_px[rng.choice(len(arm_px), max_pixels, replace=False)]
-    if len(scene_px) > max_pixels:
-        scene_px = scene_px[rng.choice(len(scene_px), max_pixels, replace=False)]
+    arm_px = sample(arm_px, min(len(arm_px), max_pixels))
+    if objects_rgb is not None and len(objects_rgb):
+        n_objects = int(OBJECT_SHARE * max_pixels)
+        scene_px = np.concatenate([sample(scene_px, max_pixels - n_objects), sample(objects_rgb, n_objects)])
+    else:
+        scene_px = sample(scene_px, min(len(scene_px), max_pixels))
     return ColourModel.learn(arm_px, scene_px, bins)
 
 
@@ -319,17 +332,18 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
             in_front[f] = (points, occluders(points, poses[f][:3, 3], grid, rho))
         return in_front[f]
 
-    masks = []
+    masks, objects = [], []
     for f in learn:
         points, occluder = occluding(f)
         # Things in front of the known scene that were already there PERSISTENCE_S earlier are not the arm,
         # which moves: they are objects the initial cloud missed (dark ones lose their LiDAR depth, at random
         # from frame to frame, hence several earlier frames).
         earlier = [occluding(g) for g in sorted({max(0, f - k * lag) for k in range(1, PERSISTENCE_FRAMES + 1)})]
-        occluder = occluder & ~near_points(points, np.concatenate([p[o] for p, o in earlier]), rho)
-        masks.append(arm_learning_mask(occluder, np.asarray(distance[f], np.float32), min_area))
+        persistent = occluder & near_points(points, np.concatenate([p[o] for p, o in earlier]), rho)
+        objects.append(rgb[f][persistent])  # ... and their colours are the scene's, weighted up
+        masks.append(arm_learning_mask(occluder & ~persistent, np.asarray(distance[f], np.float32), min_area))
     scene_frames = np.unique(np.linspace(0, max(0, static_end - 1), num=min(static_end, 20)).astype(int))
-    model = learn_colour_model(rgb.get_orthogonal_selection((np.asarray(learn),)), np.stack(masks), rgb.get_orthogonal_selection((scene_frames,)), params.color_bins)
+    model = learn_colour_model(rgb.get_orthogonal_selection((np.asarray(learn),)), np.stack(masks), rgb.get_orthogonal_selection((scene_frames,)), params.color_bins, objects_rgb=np.concatenate(objects))
     return AppearanceSegmenter(model, static_end, rho, params)
 
 
