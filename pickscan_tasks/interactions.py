@@ -24,6 +24,7 @@ from prefect import task
 
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
 from pickscan_tasks.config import BestFrameParams, InteractionParams
+from pickscan_tasks.metrics import masks_iou
 
 __all__ = [
     "BestFrame",
@@ -148,11 +149,7 @@ def consecutive_ious(masks: np.ndarray) -> np.ndarray:
         raise ValueError(f"masks must be (n, h, w), got shape {masks.shape}")
     if masks.shape[0] < 2:
         return np.zeros(0, dtype=np.float64)
-    flat = masks.reshape(masks.shape[0], -1)
-    inter = np.count_nonzero(flat[:-1] & flat[1:], axis=1)
-    union = np.count_nonzero(flat[:-1] | flat[1:], axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(union > 0, inter / np.maximum(union, 1), np.nan)
+    return masks_iou(masks[:-1], masks[1:])
 
 
 @dataclass(frozen=True)
