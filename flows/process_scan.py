@@ -91,7 +91,7 @@ def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanCon
     moving = step(moving_task, "moving", (poses, cloud), c.moving)
     arm = step(arm_task, "arm", (moving, static), c.arm, c.moving.rho_m, c.moving.depth_trunc_m)
     candidates = step(candidates_task, "candidates", (arm, moving), c.candidates, c.moving)
-    interactions = step(interactions_task, "interactions", (candidates, static), c.interactions)
+    interactions = step(interactions_task, "interactions", (candidates, static), c.interactions, c.candidates.max_fingertip_distance_m)
     step(best_frames_task, "best_frames", (interactions, candidates), c.best_frame)
 
     store = ScanStore.open(store_path, mode="r")

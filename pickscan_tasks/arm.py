@@ -333,15 +333,25 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
         return in_front[f]
 
     masks, objects = [], []
+    arm_of: dict[int, np.ndarray] = {}
     for f in learn:
         points, occluder = occluding(f)
         # Things in front of the known scene that were already there PERSISTENCE_S earlier are not the arm,
         # which moves: they are objects the initial cloud missed (dark ones lose their LiDAR depth, at random
-        # from frame to frame, hence several earlier frames).
-        earlier = [occluding(g) for g in sorted({max(0, f - k * lag) for k in range(1, PERSISTENCE_FRAMES + 1)})]
-        persistent = occluder & near_points(points, np.concatenate([p[o] for p, o in earlier]), rho)
+        # from frame to frame, hence several earlier frames). Only the earlier frames' non-arm pixels count: a
+        # slow arm overlaps where it was half a second before, and must not be taken for a static object.
+        # Before the static end there is no arm, so the induction starts from objects alone.
+        earlier = sorted({max(0, f - k * lag) for k in range(1, PERSISTENCE_FRAMES + 1)})
+        reference = []
+        for g in earlier:
+            g_points, g_occluder = occluding(g)
+            if g in arm_of:
+                g_occluder = g_occluder & ~arm_of[g]
+            reference.append(g_points[g_occluder])
+        persistent = occluder & near_points(points, np.concatenate(reference), rho)
         objects.append(rgb[f][persistent])  # ... and their colours are the scene's, weighted up
-        masks.append(arm_learning_mask(occluder & ~persistent, np.asarray(distance[f], np.float32), min_area))
+        arm_of[f] = arm_learning_mask(occluder & ~persistent, np.asarray(distance[f], np.float32), min_area)
+        masks.append(arm_of[f])
     scene_frames = np.unique(np.linspace(0, max(0, static_end - 1), num=min(static_end, 20)).astype(int))
     model = learn_colour_model(rgb.get_orthogonal_selection((np.asarray(learn),)), np.stack(masks), rgb.get_orthogonal_selection((scene_frames,)), params.color_bins, objects_rgb=np.concatenate(objects))
     return AppearanceSegmenter(model, static_end, rho, params)
@@ -349,7 +359,7 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
 
 @task(name="arm-segmentation", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
 def arm_task(moving_ref: StoreRef, static_ref: StoreRef, params: ArmParams, rho: float, depth_trunc: float, fingerprint: str) -> StoreRef:
-    """``arm/mask`` (T,h,w) bool from the configured backend."""
+    """``arm/mask`` (T,h,w) bool from the configured backend and ``arm/area`` (T,) its fraction of the image."""
     with writing_step(moving_ref.store, "arm", params.model_dump(mode="json"), fingerprint) as (store, group, attrs):
         static_end = int(store.root["static"].attrs["static_end_frame"])
         segmenter = make_segmenter(store, params, static_end, rho, depth_trunc)
@@ -367,5 +377,6 @@ def arm_task(moving_ref: StoreRef, static_ref: StoreRef, params: ArmParams, rho:
             for_each_chunk(store, work, workers=1 if isinstance(segmenter, OnnxSegmenter) else None)
         if isinstance(segmenter, AppearanceSegmenter):
             group.create_array("colour_log_odds", data=segmenter.model.log_odds)
+        group.create_array("area", data=area.astype(np.float32))
         attrs.update(backend=params.backend, frames_with_arm=int((area > 0).sum()))
     return StoreRef(store=moving_ref.store, group="arm", fingerprint=fingerprint)

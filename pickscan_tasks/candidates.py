@@ -12,7 +12,7 @@ Conventions:
 Deliberate differences from the research code (method reference §4):
     * a blob without any 3D point never wins the closest-blob choice (Open3D returned distance 0 for an empty
       target, so such blobs won automatically);
-    * an empty candidate gives ``d_object = NaN``, not 0 (which faked interactions);
+    * an empty candidate gives ``d_object = +inf`` ("nothing within reach"), not 0 (which faked interactions);
     * a fingertip band thinner than one row still keeps the arm's top row (the research code's fingertip mask
       was empty for an arm at most 10 rows tall, which sent the frame to the "no fingertips" fallback);
     * the arm mask is dilated before removal, because its edge pixels mix arm and object depth.
@@ -261,8 +261,11 @@ def fingertip_signals(
       fingertip pixels where it is finite;
     * ``d_object``: median over the fingertip points of the distance to the nearest 3D point of the candidate.
 
-    Each is NaN when its inputs are empty (no fingertip distance; no fingertip point or no candidate point),
-    never 0: the research code's 0 for an empty candidate made every such frame look like an interaction.
+    ``d_static`` is NaN without a fingertip distance. ``d_object`` is NaN without a fingertip point, and
+    +inf when there are fingertip points but the candidate has none (no object within reach: the candidate
+    step only keeps a blob within ``max_fingertip_distance_m``). Never 0: the research code's 0 for an empty
+    candidate made every such frame look like an interaction; +inf lets the interaction logic tell "the
+    fingertips touch nothing" (which may end an interaction) from "unknown" (which keeps the state).
 
     Args:
         distance: (h, w) float (float16 allowed) metres, NaN where there is no depth.
@@ -281,8 +284,7 @@ def fingertip_signals(
     tips = _finite_points(points, fingertips)
     if tips.shape[0]:
         target = _finite_points(points, np.asarray(candidate, dtype=bool))
-        if target.shape[0]:
-            d_object = float(np.median(_tree(target).query(tips, k=1)[0]))
+        d_object = float(np.median(_tree(target).query(tips, k=1)[0])) if target.shape[0] else float("inf")
     return d_static, d_object
 
 

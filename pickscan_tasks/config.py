@@ -168,7 +168,8 @@ class CandidateParams(Section):
     (reference: no dilation)."""
 
     max_fingertip_distance_m: float = Field(0.10, gt=0)
-    """The chosen blob's mean distance to the fingertips must be at most this; otherwise the frame has no candidate."""
+    """The chosen blob's median distance to the fingertips must be at most this; otherwise the frame has no
+    candidate (and the fingertips "touch nothing within reach", which may end an interaction)."""
 
     depth_edge_m: float = Field(0.03, gt=0)
     """Neighbouring pixels whose 3D points are farther apart than this are not connected: a held object and the
@@ -193,6 +194,10 @@ class InteractionParams(Section):
 
     min_duration_s: float = Field(100 / 60, ge=0)
     """Shorter interactions are dropped (reference: more than 100 frames at 60 fps)."""
+
+    hand_absent_s: float = Field(0.5, gt=0)
+    """An interaction ends when no arm is seen for this long (the hand left the view after putting the object
+    down; the research code had no rule and merged the next interaction into this one)."""
 
 
 class BestFrameParams(Section):

@@ -169,16 +169,6 @@ class DistanceGrid:
         sampled = torch.nn.functional.grid_sample(volume, norm.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border", align_corners=True)
         out = torch.where(ok, sampled.view(-1) + outside, torch.nan)
         return out.reshape(shape).numpy()
-        dims = np.array(self.values.shape, np.float32)
-        g = (q[ok] - self.origin.astype(np.float32)) / np.float32(self.cell)  # in cell units
-        clamped = np.clip(g, 0, dims - 1)
-        outside = np.sqrt(((g - clamped) ** 2).sum(axis=1)) * np.float32(self.cell)
-        norm = 2 * clamped / (dims - 1) - 1  # grid_sample wants [-1, 1] with align_corners
-        grid = torch.from_numpy(np.ascontiguousarray(norm[:, ::-1])).view(1, 1, 1, -1, 3)  # (x, y, z) -> (W, H, D)
-        volume = torch.from_numpy(self.values)[None, None]
-        sampled = torch.nn.functional.grid_sample(volume, grid, mode="bilinear", padding_mode="border", align_corners=True)
-        out[ok] = sampled.view(-1).numpy() + outside
-        return out.reshape(shape)
 
 
 def fuse_static_cloud(read_depth, poses: np.ndarray, K: np.ndarray, stop: int, fps: float, params: InitialCloudParams, confidence=None) -> np.ndarray:

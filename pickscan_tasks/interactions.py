@@ -30,6 +30,7 @@ __all__ = [
     "BestFrame",
     "consecutive_ious",
     "detect_interactions",
+    "long_runs",
     "mask_iou",
     "nan_median_filter",
     "select_best_frame",
@@ -75,6 +76,8 @@ def detect_interactions(
     fps: float,
     params: InteractionParams,
     first_frame: int = 0,
+    hand_present: np.ndarray | None = None,
+    reach_m: float = np.inf,
 ) -> list[tuple[int, int]]:
     """Interaction periods: the fingertips are closer to the candidate object than to the initial scene.
 
@@ -85,12 +88,21 @@ def detect_interactions(
     one still open at the end ends at the last frame whose δ is finite. Intervals lasting at least
     ``params.min_duration_s`` (``(end - start + 1) / fps``) are kept.
 
+    Two further close rules end an interaction after the object is put down, when the candidate is gone:
+
+    * ``d_object = +inf`` (fingertips seen, no object within ``reach_m``) says only ``d_object > reach_m``, so
+      ``d_static - reach_m`` bounds δ from above: such a sample closes when that bound is below
+      ``-hysteresis_m`` (the fingertips are nearer the scene than any object could be) and never opens;
+    * a run of at least ``params.hand_absent_s`` seconds without a hand (``hand_present`` False) closes.
+
     Args:
         d_static: (T',) metres, fingertips to the initial cloud, for frames ``first_frame ..``; NaN = unknown.
-        d_object: (T',) metres, fingertips to the candidate object, same frames.
+        d_object: (T',) metres, fingertips to the candidate object, same frames; +inf = nothing within reach.
         fps: frames per second of the capture (> 0).
-        params: median kernel, hysteresis (metres), minimum duration (seconds).
+        params: median kernel, hysteresis (metres), minimum duration and hand absence (seconds).
         first_frame: capture index of the signals' first sample (typically the static-phase end).
+        hand_present: (T',) bool, whether the frame has an arm; None = always.
+        reach_m: the candidate step's maximum fingertip-to-object distance (metres).
 
     Returns:
         ``[(start, end), ...]`` inclusive capture frame indices, in time order, non-overlapping.
@@ -103,10 +115,21 @@ def detect_interactions(
         raise ValueError(f"fps must be > 0, got {fps!r}")
     if d_static.size == 0:
         return []
-    delta = nan_median_filter(d_static, params.median_kernel) - nan_median_filter(d_object, params.median_kernel)
     h = params.hysteresis_m
+    static_f = nan_median_filter(d_static, params.median_kernel)
+    object_f = nan_median_filter(d_object, params.median_kernel)
+    with np.errstate(invalid="ignore"):
+        delta = static_f - object_f
+        out_of_reach = object_f == np.inf
+        bound = static_f[out_of_reach] - reach_m
+        delta[out_of_reach] = np.where(bound < -h, bound, np.nan)  # may close, never opens
     # Decisive samples only; comparisons with NaN are False, so NaN samples are never decisive.
     event = np.where(delta > h, 1, 0) - np.where(delta < -h, 1, 0)
+    if hand_present is not None:
+        absent = ~np.asarray(hand_present, dtype=bool)
+        if absent.shape != d_static.shape:
+            raise ValueError(f"hand_present {absent.shape} must match the signals {d_static.shape}")
+        event[long_runs(absent, int(np.ceil(params.hand_absent_s * fps - _DURATION_EPS_S)))] = -1
     at = np.flatnonzero(event)
     if at.size == 0:
         return []
@@ -123,6 +146,18 @@ def detect_interactions(
     keep = n_frames / float(fps) >= params.min_duration_s - _DURATION_EPS_S
     offset = int(first_frame)
     return [(int(s) + offset, int(e) + offset) for s, e in zip(opens[keep], ends[keep])]
+
+
+def long_runs(flags: np.ndarray, min_length: int) -> np.ndarray:
+    """(T,) bool: the samples of ``flags`` (T,) bool that belong to a run of True at least ``min_length`` long."""
+    flags = np.asarray(flags, dtype=bool)
+    edges = np.diff(np.concatenate(([0], flags.view(np.int8), [0])))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    out = np.zeros(flags.shape, bool)
+    for a, b in zip(starts, stops):
+        if b - a >= max(1, min_length):
+            out[a:b] = True
+    return out
 
 
 def mask_iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -210,13 +245,18 @@ def select_best_frame(masks: np.ndarray, start: int, params: BestFrameParams) ->
 
 
 @task(name="interactions", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
-def interactions_task(candidates_ref: StoreRef, static_ref: StoreRef, params: InteractionParams, fingerprint: str) -> StoreRef:
+def interactions_task(candidates_ref: StoreRef, static_ref: StoreRef, params: InteractionParams, reach_m: float, fingerprint: str) -> StoreRef:
     """Group ``interactions`` with attribute ``periods``: inclusive ``[start, end]`` frame pairs."""
     with writing_step(candidates_ref.store, "interactions", params.model_dump(mode="json"), fingerprint) as (store, _, attrs):
         start = int(store.root["static"].attrs["static_end_frame"])
         g = store.root["candidates"]
         d_static, d_object = np.asarray(g["d_static"][...]), np.asarray(g["d_object"][...])
-        periods = detect_interactions(d_static[start:], d_object[start:], store.fps, params, first_frame=start) if start < store.num_frames else []
+        hand = np.asarray(store.root["arm"]["area"][...]) > 0
+        periods = (
+            detect_interactions(d_static[start:], d_object[start:], store.fps, params, first_frame=start, hand_present=hand[start:], reach_m=reach_m)
+            if start < store.num_frames
+            else []
+        )
         attrs["periods"] = [[int(a), int(b)] for a, b in periods]
     return StoreRef(store=candidates_ref.store, group="interactions", fingerprint=fingerprint)
 

@@ -346,13 +346,13 @@ def test_fingertip_signals_even_count_median():
     assert d_object == pytest.approx((0.5 + math.sqrt(1.25)) / 2, abs=1e-7)
 
 
-def test_fingertip_signals_nan_on_empty_inputs_never_zero():
+def test_fingertip_signals_on_empty_inputs_never_zero():
     distance, tips, cand, pts = signal_frame()
     d_static, d_object = fingertip_signals(distance, tips, np.zeros_like(cand), pts)
-    assert d_static == 0.25 and math.isnan(d_object)  # empty candidate: NaN, not the reference's 0
+    assert d_static == 0.25 and d_object == math.inf  # empty candidate: nothing within reach, not the reference's 0
     cand_without_points = np.zeros_like(cand)
     cand_without_points[2, 2] = True
-    assert math.isnan(fingertip_signals(distance, tips, cand_without_points, pts)[1])
+    assert fingertip_signals(distance, tips, cand_without_points, pts)[1] == math.inf
     both = fingertip_signals(distance, np.zeros_like(tips), cand, pts)
     assert math.isnan(both[0]) and math.isnan(both[1])
     no_depth = fingertip_signals(np.full((3, 4), NAN, np.float16), tips, cand, nan_points(3, 4))

@@ -14,6 +14,7 @@ from pickscan_tasks.interactions import (
     BestFrame,
     consecutive_ious,
     detect_interactions,
+    long_runs,
     mask_iou,
     nan_median_filter,
     select_best_frame,
@@ -112,6 +113,41 @@ def test_interaction_open_at_the_end_closes_at_last_finite_delta():
 
 def test_first_frame_offset():
     assert detect([-1, 1, 1, -1, 1, NAN], raw(), first_frame=100) == [(101, 102), (104, 104)]
+
+
+def test_out_of_reach_samples_close_but_never_open():
+    # reach 0.1 m, h = 0.005: d_object = inf bounds δ by d_static - 0.1
+    inf = math.inf
+    d_static = np.array([0.30, 0.30, 0.30, 0.20, 0.03, 0.30, 0.30])
+    d_object = np.array([inf, 0.02, 0.02, inf, inf, inf, 0.02])
+    params = raw(0.005)
+    # frame 0: bound +0.2 cannot open; opens at 1; frame 3: bound +0.1, keeps; frame 4: bound -0.07 closes;
+    # frame 5: bound +0.2 cannot reopen; frame 6 opens again
+    assert detect_interactions(d_static, d_object, 1.0, params, reach_m=0.1) == [(1, 3), (6, 6)]
+    # without the reach every out-of-reach sample is a close (δ = -inf would be decisive), with it not:
+    assert detect_interactions(d_static, d_object, 1.0, params, reach_m=0.1) != detect_interactions(d_static, np.where(np.isinf(d_object), 1.0, d_object), 1.0, params)
+
+
+def test_hand_absent_long_enough_closes():
+    # open from 1; the hand is gone for frames 3..5 (3 frames = 1.5 s at 2 fps >= 1.0 s): closes at 3
+    d_static = np.array([0.0, 0.3, 0.3, NAN, NAN, NAN, 0.3, 0.3])
+    d_object = np.array([0.3, 0.0, 0.0, NAN, NAN, NAN, 0.0, 0.0])
+    hand = np.array([1, 1, 1, 0, 0, 0, 1, 1], bool)
+    params = InteractionParams(median_kernel=1, hysteresis_m=0.005, min_duration_s=0.0, hand_absent_s=1.0)
+    assert detect_interactions(d_static, d_object, 2.0, params, hand_present=hand) == [(1, 2), (6, 7)]
+    # a 1-frame absence (0.5 s < 1.0 s) keeps the state: one interaction
+    hand_short = np.array([1, 1, 1, 0, 1, 1, 1, 1], bool)
+    assert detect_interactions(d_static, d_object, 2.0, params, hand_present=hand_short) == [(1, 7)]
+    with pytest.raises(ValueError):
+        detect_interactions(d_static, d_object, 2.0, params, hand_present=hand[:-1])
+
+
+def test_long_runs_hand_values():
+    flags = np.array([1, 1, 0, 1, 1, 1, 0, 0, 1], bool)
+    assert long_runs(flags, 3).tolist() == [0, 0, 0, 1, 1, 1, 0, 0, 0]
+    assert long_runs(flags, 2).tolist() == [1, 1, 0, 1, 1, 1, 0, 0, 0]
+    assert long_runs(flags, 1).tolist() == flags.tolist()
+    assert long_runs(np.zeros(0, bool), 2).tolist() == []
 
 
 def test_single_frame_spike_is_removed_by_the_median_filter():
