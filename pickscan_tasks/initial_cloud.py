@@ -2,9 +2,8 @@
 
 The cloud is the voxel-centroid cloud of the static-phase frames (one point per voxel seen by at least
 ``min_views`` frames). Its distance structure is a dense grid over the cloud's bounding box (plus a margin)
-that stores, per cell, the index of the cloud point nearest to the cell (a Euclidean feature transform,
-built once); a query looks at the stored points of its cell and the six face neighbours, so it costs a
-handful of array gathers and no tree search.
+holding the distance from each cell centre to the cloud (exact near the cloud, a Euclidean distance
+transform beyond), built once and interpolated trilinearly per query.
 """
 
 from __future__ import annotations
@@ -23,9 +22,13 @@ from storage.errors import ScanInputError
 from storage.geometry import unit_rays
 from storage.store import ScanStore
 
+# The steps parallelise over frame chunks, a thread per core; torch's own intra-op threads on top of them
+# oversubscribe the cores. Measured on 2 busy cores: 279 ms per full-frame distance query with 2 torch
+# threads, 10.9 ms with 1.
+torch.set_num_threads(1)
+
 _KEY_BITS = 21
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
-_FACE_OFFSETS = np.array([[0, 0, 0], [1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], dtype=np.int64)
 
 
 def world_points(depth: np.ndarray, K: np.ndarray, pose: np.ndarray, depth_trunc: float) -> np.ndarray:
@@ -158,8 +161,8 @@ class DistanceGrid:
         shape = q.shape[:-1]
         q = q.reshape(-1, 3)
         ok = torch.isfinite(q).all(dim=1)
-        # In torch, which runs these element-wise passes on every core; NaN rows are parked at the origin
-        # and set back to NaN at the end.
+        # torch's grid_sample is the trilinear sampler; NaN rows are parked at the origin and set back to NaN
+        # at the end.
         dims = torch.tensor(self.values.shape, dtype=torch.float32)
         g = (torch.where(ok[:, None], q, 0.0) - torch.from_numpy(self.origin.astype(np.float32))) / self.cell
         clamped = torch.minimum(g.clamp(min=0.0), dims - 1)
