@@ -12,13 +12,16 @@ Conventions:
 Deliberate differences from the research code (method reference §4):
     * a blob without any 3D point never wins the closest-blob choice (Open3D returned distance 0 for an empty
       target, so such blobs won automatically);
-    * an empty candidate gives ``d_object = +inf`` ("nothing within reach"), not 0 (which faked interactions);
+    * ``d_object`` is the nearest blob's distance even beyond reach (where the candidate is empty), +inf with
+      no blob at all, never the research code's 0 for an empty candidate (which faked interactions);
     * a fingertip band thinner than one row still keeps the arm's top row (the research code's fingertip mask
       was empty for an arm at most 10 rows tall, which sent the frame to the "no fingertips" fallback);
     * the arm mask is dilated before removal, because its edge pixels mix arm and object depth.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -32,7 +35,7 @@ from pickscan_tasks.config import CandidateParams, MovingParams
 from pickscan_tasks.initial_cloud import world_points
 from pickscan_tasks.progress import frame_progress
 
-__all__ = ["candidate_mask", "candidates_task", "choose_blob", "fingertip_mask", "fingertip_signals", "split_blobs"]
+__all__ = ["BlobChoice", "Candidate", "candidate_mask", "candidates_task", "choose_blob", "fingertip_mask", "fingertip_static_distance", "split_blobs"]
 
 #: Tolerance on the band's row cutoff, so that ``0.1 * 30 = 3.0000000000000004`` does not add a row and
 #: ``2.9999999999999996`` does not lose one.
@@ -134,7 +137,21 @@ def _tree(points: np.ndarray) -> cKDTree:
     return cKDTree(points, balanced_tree=False, compact_nodes=False)
 
 
-def choose_blob(labels: np.ndarray, count: int, points: np.ndarray, fingertips: np.ndarray, max_distance: float = np.inf) -> int:
+class BlobChoice(NamedTuple):
+    """The outcome of :func:`choose_blob`.
+
+    Attributes:
+        label: the chosen blob in 1..count, 0 for none.
+        distance: metres, the nearest blob's median fingertip distance ``d(b)`` whether or not it is within
+            ``max_distance`` (the ``d_object`` signal); +inf when no blob has a 3D point; NaN without
+            fingertip points.
+    """
+
+    label: int
+    distance: float
+
+
+def choose_blob(labels: np.ndarray, count: int, points: np.ndarray, fingertips: np.ndarray, max_distance: float = np.inf) -> BlobChoice:
     """The blob nearest the fingertips: argmin over blobs of the median fingertip-to-blob distance.
 
     For blob b, ``d(b)`` = median over the fingertip points (fingertip pixels with a 3D point) of the distance
@@ -151,10 +168,11 @@ def choose_blob(labels: np.ndarray, count: int, points: np.ndarray, fingertips: 
         fingertips: (h, w) bool fingertip mask.
 
     Returns:
-        The chosen label in 1..count, or 0 when no blob has a 3D point.
+        The :class:`BlobChoice`; label 0 when no blob has a 3D point or the nearest is beyond ``max_distance``.
     """
+    tips = _finite_points(points, np.asarray(fingertips, dtype=bool))
     if count <= 0:
-        return 0
+        return BlobChoice(0, float("inf") if tips.shape[0] else float("nan"))
     flat_labels = labels.reshape(-1)
     pixel = np.flatnonzero(flat_labels != 0)  # flatnonzero of a bool array is much faster than of int32
     pts = _gather(points, pixel)
@@ -162,10 +180,9 @@ def choose_blob(labels: np.ndarray, count: int, points: np.ndarray, fingertips: 
     pts, lab = np.compress(valid, pts, axis=0), np.compress(valid, np.take(flat_labels, pixel))
     n_points = np.bincount(lab, minlength=count + 1)[: count + 1]
     if not n_points[1:].any():
-        return 0
-    tips = _finite_points(points, np.asarray(fingertips, dtype=bool))
+        return BlobChoice(0, float("inf") if tips.shape[0] else float("nan"))
     if tips.shape[0] == 0:
-        return int(np.argmax(n_points[1:])) + 1  # argmax returns the first (lowest) label on ties
+        return BlobChoice(int(np.argmax(n_points[1:])) + 1, float("nan"))  # argmax: the lowest label on ties
     # Group the blob points by label once (stable sort keeps raster order inside a blob), then one tree per
     # blob: a loop over the few blobs, never over pixels.
     order = np.argsort(lab, kind="stable")
@@ -196,8 +213,8 @@ def choose_blob(labels: np.ndarray, count: int, points: np.ndarray, fingertips: 
         mean_d[b] = np.median(_tree(blob).query(tips, k=1)[0])
         best = min(best, mean_d[b])
     if best > max_distance:  # nothing near the fingertips: better no candidate than the wall behind the hand
-        return 0
-    return int(np.argmin(mean_d)) + 1
+        return BlobChoice(0, float(best))
+    return BlobChoice(int(np.argmin(mean_d)) + 1, float(best))
 
 
 def depth_edges(points: np.ndarray, max_gap: float) -> np.ndarray:
@@ -218,7 +235,21 @@ def depth_edges(points: np.ndarray, max_gap: float) -> np.ndarray:
     return edge
 
 
-def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, params: CandidateParams) -> np.ndarray:
+class Candidate(NamedTuple):
+    """The candidate of one frame.
+
+    Attributes:
+        mask: (h, w) bool, the chosen blob; all False when no blob qualifies.
+        d_object: metres, the nearest blob's median fingertip distance (:attr:`BlobChoice.distance`), even
+            when that blob is beyond reach and not chosen: a put-down object the hand moved away from is far
+            from the fingertips, which ends the interaction. +inf without any blob, NaN without fingertips.
+    """
+
+    mask: np.ndarray
+    d_object: float
+
+
+def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, params: CandidateParams) -> Candidate:
     """The candidate object mask of one frame: moving minus the (dilated) arm and depth edges, the blob nearest
     the fingertips.
 
@@ -229,7 +260,7 @@ def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, para
         params: blob area (fraction of h*w), connectivity, fingertip band, arm dilation (pixels, square kernel).
 
     Returns:
-        (h, w) bool: the chosen blob, all False when no blob qualifies.
+        The :class:`Candidate`.
     """
     moving = np.asarray(moving, dtype=bool)
     arm = np.asarray(arm, dtype=bool)
@@ -244,48 +275,21 @@ def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, para
     objects = moving & ~removed & ~depth_edges(points, params.depth_edge_m)
     min_area = int(round(params.min_blob_fraction * h * w))
     labels, count = split_blobs(objects, min_area, params.connectivity)
-    if count == 0:
-        return np.zeros((h, w), dtype=bool)
-    chosen = choose_blob(labels, count, points, fingertip_mask(arm, params.fingertip_band), params.max_fingertip_distance_m)
-    if chosen == 0:
-        return np.zeros((h, w), dtype=bool)
-    return labels == chosen
+    choice = choose_blob(labels, count, points, fingertip_mask(arm, params.fingertip_band), params.max_fingertip_distance_m)
+    return Candidate(labels == choice.label if choice.label else np.zeros((h, w), dtype=bool), choice.distance)
 
 
-def fingertip_signals(
-    distance: np.ndarray, fingertips: np.ndarray, candidate: np.ndarray, points: np.ndarray
-) -> tuple[float, float]:
-    """The two interaction signals of one frame, ``(d_static, d_object)`` in metres.
-
-    * ``d_static``: median of ``distance`` (each pixel's distance to the initial static cloud) over the
-      fingertip pixels where it is finite;
-    * ``d_object``: median over the fingertip points of the distance to the nearest 3D point of the candidate.
-
-    ``d_static`` is NaN without a fingertip distance. ``d_object`` is NaN without a fingertip point, and
-    +inf when there are fingertip points but the candidate has none (no object within reach: the candidate
-    step only keeps a blob within ``max_fingertip_distance_m``). Never 0: the research code's 0 for an empty
-    candidate made every such frame look like an interaction; +inf lets the interaction logic tell "the
-    fingertips touch nothing" (which may end an interaction) from "unknown" (which keeps the state).
+def fingertip_static_distance(distance: np.ndarray, fingertips: np.ndarray) -> float:
+    """The ``d_static`` signal of one frame: the median of ``distance`` (each pixel's distance to the initial
+    static cloud, metres) over the fingertip pixels where it is finite; NaN when there are none (never 0).
 
     Args:
         distance: (h, w) float (float16 allowed) metres, NaN where there is no depth.
         fingertips: (h, w) bool fingertip mask (from :func:`fingertip_mask`).
-        candidate: (h, w) bool candidate object mask.
-        points: (h, w, 3) float world points in metres, NaN where there is no depth.
-
-    Returns:
-        ``(d_static, d_object)`` as Python floats (float64).
     """
-    fingertips = np.asarray(fingertips, dtype=bool)
-    d_tips = distance[fingertips].astype(np.float64)
+    d_tips = distance[np.asarray(fingertips, dtype=bool)].astype(np.float64)
     d_tips = d_tips[np.isfinite(d_tips)]
-    d_static = float(np.median(d_tips)) if d_tips.size else float("nan")
-    d_object = float("nan")
-    tips = _finite_points(points, fingertips)
-    if tips.shape[0]:
-        target = _finite_points(points, np.asarray(candidate, dtype=bool))
-        d_object = float(np.median(_tree(target).query(tips, k=1)[0])) if target.shape[0] else float("inf")
-    return d_static, d_object
+    return float(np.median(d_tips)) if d_tips.size else float("nan")
 
 
 @task(name="candidates", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
@@ -309,9 +313,8 @@ def candidates_task(arm_ref: StoreRef, moving_ref: StoreRef, params: CandidatePa
                     points = world_points(depth_chunk[i], store.K, poses[a + i], moving.depth_trunc_m)
                     with np.errstate(invalid="ignore"):
                         is_moving = dist_chunk[i] >= moving.rho_m
-                    out[i] = candidate_mask(is_moving, arm_chunk[i], points, params)
-                    tips = fingertip_mask(arm_chunk[i], params.fingertip_band)
-                    d_static[a + i], d_object[a + i] = fingertip_signals(dist_chunk[i], tips, out[i], points)
+                    out[i], d_object[a + i] = candidate_mask(is_moving, arm_chunk[i], points, params)
+                    d_static[a + i] = fingertip_static_distance(dist_chunk[i], fingertip_mask(arm_chunk[i], params.fingertip_band))
                 masks[a:b] = out
                 advance(b - a)
 

@@ -169,7 +169,7 @@ class CandidateParams(Section):
 
     max_fingertip_distance_m: float = Field(0.10, gt=0)
     """The chosen blob's median distance to the fingertips must be at most this; otherwise the frame has no
-    candidate (and the fingertips "touch nothing within reach", which may end an interaction)."""
+    candidate (the d_object signal still records the nearest blob's distance)."""
 
     depth_edge_m: float = Field(0.03, gt=0)
     """Neighbouring pixels whose 3D points are farther apart than this are not connected: a held object and the
@@ -194,6 +194,11 @@ class InteractionParams(Section):
 
     min_duration_s: float = Field(100 / 60, ge=0)
     """Shorter interactions are dropped (reference: more than 100 frames at 60 fps)."""
+
+    merge_gap_s: float = Field(1.0, ge=0)
+    """Interactions separated by a gap shorter than this are one: putting an object down and grasping the
+    next takes longer (the hand travels between them), while a hand that hides the held object from the
+    camera for a moment can make δ dip below the band."""
 
     hand_absent_s: float = Field(0.5, gt=0)
     """An interaction ends when no arm is seen for this long (the hand left the view after putting the object

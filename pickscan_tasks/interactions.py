@@ -85,19 +85,21 @@ def detect_interactions(
     ``δ = d_static - d_object``. A two-state machine runs over δ: closed → open at a frame with
     ``δ > +hysteresis_m``, open → closed at a frame with ``δ < -hysteresis_m``; NaN and values within
     ``±hysteresis_m`` keep the state. An interaction opened at frame s and closed at frame c is ``(s, c - 1)``;
-    one still open at the end ends at the last frame whose δ is finite. Intervals lasting at least
-    ``params.min_duration_s`` (``(end - start + 1) / fps``) are kept.
+    one still open at the end ends at the last frame whose δ is finite. Intervals separated by fewer than
+    ``params.merge_gap_s`` seconds of frames are merged, then those lasting at least ``params.min_duration_s``
+    (``(end - start + 1) / fps``) are kept.
 
     Two further close rules end an interaction after the object is put down, when the candidate is gone:
 
-    * ``d_object = +inf`` (fingertips seen, no object within ``reach_m``) says only ``d_object > reach_m``, so
-      ``d_static - reach_m`` bounds δ from above: such a sample closes when that bound is below
-      ``-hysteresis_m`` (the fingertips are nearer the scene than any object could be) and never opens;
+    * ``d_object = +inf`` (fingertips seen, no moving blob at all: the object is hidden or there is none)
+      is read as "no object within ``reach_m``", so ``d_static - reach_m`` bounds δ from above: such a sample
+      closes when that bound is below ``-hysteresis_m`` (the fingertips are nearer the scene than a held
+      object could be) and never opens;
     * a run of at least ``params.hand_absent_s`` seconds without a hand (``hand_present`` False) closes.
 
     Args:
         d_static: (T',) metres, fingertips to the initial cloud, for frames ``first_frame ..``; NaN = unknown.
-        d_object: (T',) metres, fingertips to the candidate object, same frames; +inf = nothing within reach.
+        d_object: (T',) metres, fingertips to the nearest moving blob, same frames; +inf = no blob.
         fps: frames per second of the capture (> 0).
         params: median kernel, hysteresis (metres), minimum duration and hand absence (seconds).
         first_frame: capture index of the signals' first sample (typically the static-phase end).
@@ -142,6 +144,9 @@ def detect_interactions(
     ends = closes - 1
     if opens.size > closes.size:
         ends = np.append(ends, np.flatnonzero(np.isfinite(delta))[-1])
+    if opens.size > 1:  # merge across short gaps (frames strictly between an end and the next start)
+        joined = (opens[1:] - ends[:-1] - 1) / float(fps) < params.merge_gap_s - _DURATION_EPS_S
+        opens, ends = opens[np.concatenate(([True], ~joined))], ends[np.concatenate((~joined, [True]))]
     n_frames = ends - opens + 1
     keep = n_frames / float(fps) >= params.min_duration_s - _DURATION_EPS_S
     offset = int(first_frame)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
 
-from pickscan_tasks.candidates import candidate_mask, choose_blob, fingertip_mask, fingertip_signals, split_blobs
+from pickscan_tasks.candidates import candidate_mask, choose_blob, fingertip_mask, fingertip_static_distance, split_blobs
 from pickscan_tasks.config import CandidateParams
 
 NAN = np.nan
@@ -167,7 +167,7 @@ def test_choose_blob_averages_over_tips_not_the_nearest_point():
     pts[0, 1] = (-0.5, 0, 0)
     pts[0, 4] = (0.5, 0, 0)  # blob 2: 0.5 to both tips -> mean 0.5
     pts[0, 5] = (0.5, 0, 3)
-    assert choose_blob(labels, 3, pts, tips) == 2
+    assert choose_blob(labels, 3, pts, tips).label == 2
 
 
 def test_choose_blob_tie_goes_to_lowest_label():
@@ -176,9 +176,9 @@ def test_choose_blob_tie_goes_to_lowest_label():
     pts[0, 1] = (1, 0, 1)
     pts[0, 4] = (3, 0, 0)  # blob 2: tip0 0.5 (to -0.5), tip1 1.5 -> mean 1
     pts[0, 5] = (-0.5, 0, 0)
-    assert choose_blob(labels, 3, pts, tips) == 1
+    assert choose_blob(labels, 3, pts, tips).label == 1
     pts[0, 5] = (-0.25, 0, 0)  # blob 2: 0.25 and 1.25 -> mean 0.75 < 1
-    assert choose_blob(labels, 3, pts, tips) == 2
+    assert choose_blob(labels, 3, pts, tips).label == 2
 
 
 def test_blob_without_points_never_wins_even_when_nearest_in_pixels():
@@ -189,9 +189,9 @@ def test_blob_without_points_never_wins_even_when_nearest_in_pixels():
     tips[2, 1:4] = True
     pts = plane_points(5, 5)
     pts[1, 1:4] = NAN
-    assert choose_blob(labels, 2, pts, tips) == 2
+    assert choose_blob(labels, 2, pts, tips).label == 2
     pts[4, 4] = NAN  # no blob has a point
-    assert choose_blob(labels, 2, pts, tips) == 0
+    assert choose_blob(labels, 2, pts, tips).label == 0
 
 
 def test_blob_pixels_without_points_are_ignored_in_its_distance():
@@ -204,7 +204,7 @@ def test_blob_pixels_without_points_are_ignored_in_its_distance():
     pts[2, 0] = (0, 0, 0)
     pts[0, 2] = (0.3, 0, 0)  # blob 1's only point: 0.3
     pts[0, 5] = (0.2, 0, 0)  # blob 2's only point: 0.2; its NaN pixels must not count as distance 0
-    assert choose_blob(labels, 2, pts, tips) == 2
+    assert choose_blob(labels, 2, pts, tips).label == 2
 
 
 def test_no_fingertip_points_picks_blob_with_most_points():
@@ -216,16 +216,16 @@ def test_no_fingertip_points_picks_blob_with_most_points():
     pts[3, 0] = (1, 0, 1)
     pts[3, 1] = (2, 0, 1)
     no_tips = np.zeros((4, 4), dtype=bool)
-    assert choose_blob(labels, 2, pts, no_tips) == 2
+    assert choose_blob(labels, 2, pts, no_tips).label == 2
     tips_without_depth = np.zeros((4, 4), dtype=bool)
     tips_without_depth[1, 3] = True
-    assert choose_blob(labels, 2, pts, tips_without_depth) == 2
+    assert choose_blob(labels, 2, pts, tips_without_depth).label == 2
     pts[0, 1] = (0, 1, 1)  # now 2 points each: tie -> lowest label
-    assert choose_blob(labels, 2, pts, no_tips) == 1
+    assert choose_blob(labels, 2, pts, no_tips).label == 1
 
 
 def test_choose_blob_without_blobs():
-    assert choose_blob(np.zeros((3, 3), dtype=np.int32), 0, plane_points(3, 3), np.ones((3, 3), bool)) == 0
+    assert choose_blob(np.zeros((3, 3), dtype=np.int32), 0, plane_points(3, 3), np.ones((3, 3), bool)).label == 0
 
 
 def test_choose_blob_matches_brute_force():
@@ -244,7 +244,7 @@ def test_choose_blob_matches_brute_force():
             means.append(np.median(cdist(tip_pts.astype(float), blob.astype(float)).min(axis=1)) if len(blob) else np.inf)
         if k == 0 or not tip_pts.size or not np.isfinite(means).any():
             continue
-        assert choose_blob(labels, k, pts, tips) == int(np.argmin(means)) + 1
+        assert choose_blob(labels, k, pts, tips).label == int(np.argmin(means)) + 1
 
 
 # --- candidate_mask -------------------------------------------------------------------------------------
@@ -266,11 +266,15 @@ def candidate_scene():
 def test_candidate_excludes_dilated_arm_and_keeps_nearest_blob():
     moving, arm, pts = candidate_scene()
     params = CandidateParams(min_blob_fraction=10 / 400, arm_dilation_px=1)
-    cand = candidate_mask(moving, arm, pts, params)
+    cand = candidate_mask(moving, arm, pts, params).mask
     expected = np.zeros((20, 20), dtype=bool)
     expected[5:9, 8:12] = True  # row 9 is within one pixel of the arm: removed with it
     assert cand.dtype == bool
     np.testing.assert_array_equal(cand, expected)
+    # d_object: fingertips (row 10, cols 8..11) to the object's nearest row 8 in the same column: 0.02 m
+    assert candidate_mask(moving, arm, pts, params).d_object == pytest.approx(0.02)
+    out_of_reach = candidate_mask(moving, arm, pts, params.model_copy(update={"max_fingertip_distance_m": 0.015}))
+    assert not out_of_reach.mask.any() and out_of_reach.d_object == pytest.approx(0.02)
 
 
 def test_candidate_without_dilation_keeps_row_next_to_arm():
@@ -278,7 +282,7 @@ def test_candidate_without_dilation_keeps_row_next_to_arm():
     # The edge columns 7 and 12 survive as 10-px blobs; the fingertips (row 10, cols 8..11) are 0.01 m from
     # the object's row 9 (mean 0.01) and 0.01..0.04 m from column 7 (mean 0.025): the object still wins.
     params = CandidateParams(min_blob_fraction=10 / 400, arm_dilation_px=0)
-    cand = candidate_mask(moving, arm, pts, params)
+    cand = candidate_mask(moving, arm, pts, params).mask
     expected = np.zeros((20, 20), dtype=bool)
     expected[5:10, 8:12] = True
     np.testing.assert_array_equal(cand, expected)
@@ -286,9 +290,9 @@ def test_candidate_without_dilation_keeps_row_next_to_arm():
 
 def test_candidate_min_area_is_rounded_fraction_of_image():
     moving, arm, pts = candidate_scene()  # after dilation: object 16 px, far blob 16 px
-    kept = candidate_mask(moving, arm, pts, CandidateParams(min_blob_fraction=16.4 / 400, arm_dilation_px=1))  # round -> 16
+    kept = candidate_mask(moving, arm, pts, CandidateParams(min_blob_fraction=16.4 / 400, arm_dilation_px=1)).mask  # round -> 16
     assert kept.sum() == 16 and kept[5, 8]
-    dropped = candidate_mask(moving, arm, pts, CandidateParams(min_blob_fraction=16.6 / 400, arm_dilation_px=1))  # round -> 17
+    dropped = candidate_mask(moving, arm, pts, CandidateParams(min_blob_fraction=16.6 / 400, arm_dilation_px=1)).mask  # round -> 17
     assert not dropped.any()
 
 
@@ -297,66 +301,49 @@ def test_candidate_without_arm_takes_blob_with_most_points():
     moving[:] = False
     moving[0:4, 0:4] = True  # 16 px
     moving[10:13, 10:15] = True  # 15 px
-    cand = candidate_mask(moving, np.zeros((20, 20), bool), pts, CandidateParams(min_blob_fraction=10 / 400))
+    cand = candidate_mask(moving, np.zeros((20, 20), bool), pts, CandidateParams(min_blob_fraction=10 / 400)).mask
     np.testing.assert_array_equal(cand, np.pad(np.ones((4, 4), bool), ((0, 16), (0, 16))))
 
 
 def test_candidate_empty_inputs():
     moving, arm, pts = candidate_scene()
     params = CandidateParams(min_blob_fraction=10 / 400)
-    assert not candidate_mask(np.zeros_like(moving), arm, pts, params).any()
-    assert not candidate_mask(arm.copy(), arm, pts, params).any()  # only the arm moves
-    no_depth = candidate_mask(moving, arm, nan_points(20, 20), params)
+    assert not candidate_mask(np.zeros_like(moving), arm, pts, params).mask.any()
+    assert not candidate_mask(arm.copy(), arm, pts, params).mask.any()  # only the arm moves
+    no_depth = candidate_mask(moving, arm, nan_points(20, 20), params).mask
     assert no_depth.shape == (20, 20) and not no_depth.any()  # blobs without points never win
 
 
-# --- fingertip_signals ----------------------------------------------------------------------------------
+# --- signals --------------------------------------------------------------------------------------------
 
 
-def signal_frame():
+def test_fingertip_static_distance_hand_made_medians():
     tips = np.zeros((3, 4), dtype=bool)
     tips[0, :] = True
     distance = np.full((3, 4), NAN, dtype=np.float16)
     distance[0, :3] = (0.125, 0.5, 0.25)  # fingertip (0,3) has no depth
     distance[2, :] = 9.0  # not fingertips: ignored
-    pts = nan_points(3, 4)
-    pts[0, 0:3] = ((0, 0, 0), (1, 0, 0), (2, 0, 0))
-    cand = np.zeros((3, 4), dtype=bool)
-    cand[2, 0:3] = True
-    pts[2, 0] = (0, 0, 0.5)
-    pts[2, 1] = (3, 0, 0)  # cand (2,2) has no point
-    return distance, tips, cand, pts
-
-
-def test_fingertip_signals_hand_made_medians():
-    distance, tips, cand, pts = signal_frame()
-    d_static, d_object = fingertip_signals(distance, tips, cand, pts)
-    assert d_static == 0.25  # median(0.125, 0.5, 0.25)
-    # tips (0,0,0), (1,0,0), (2,0,0) to {(0,0,0.5), (3,0,0)}: 0.5, sqrt(1.25) = 1.118, 1.0 -> median 1.0
-    assert d_object == pytest.approx(1.0, abs=1e-12)
-    assert isinstance(d_static, float) and isinstance(d_object, float)
-
-
-def test_fingertip_signals_even_count_median():
-    distance, tips, cand, pts = signal_frame()
+    d = fingertip_static_distance(distance, tips)
+    assert d == 0.25 and isinstance(d, float)  # median(0.125, 0.5, 0.25)
     distance[0, 2] = NAN
-    pts[0, 2] = NAN
-    d_static, d_object = fingertip_signals(distance, tips, cand, pts)
-    assert d_static == pytest.approx((0.125 + 0.5) / 2)
-    assert d_object == pytest.approx((0.5 + math.sqrt(1.25)) / 2, abs=1e-7)
+    assert fingertip_static_distance(distance, tips) == pytest.approx((0.125 + 0.5) / 2)
+    assert math.isnan(fingertip_static_distance(distance, np.zeros_like(tips)))  # NaN, never 0
+    assert math.isnan(fingertip_static_distance(np.full((3, 4), NAN, np.float16), tips))
 
 
-def test_fingertip_signals_on_empty_inputs_never_zero():
-    distance, tips, cand, pts = signal_frame()
-    d_static, d_object = fingertip_signals(distance, tips, np.zeros_like(cand), pts)
-    assert d_static == 0.25 and d_object == math.inf  # empty candidate: nothing within reach, not the reference's 0
-    cand_without_points = np.zeros_like(cand)
-    cand_without_points[2, 2] = True
-    assert fingertip_signals(distance, tips, cand_without_points, pts)[1] == math.inf
-    both = fingertip_signals(distance, np.zeros_like(tips), cand, pts)
-    assert math.isnan(both[0]) and math.isnan(both[1])
-    no_depth = fingertip_signals(np.full((3, 4), NAN, np.float16), tips, cand, nan_points(3, 4))
-    assert math.isnan(no_depth[0]) and math.isnan(no_depth[1])
+def test_choose_blob_distance_is_the_median_and_kept_beyond_reach():
+    labels, tips, pts = three_blob_frame()
+    pts[0, 0] = (-0.25, 0, 0)  # blob 1: 0.25 and 1.25 -> median of two = 0.75
+    pts[0, 4] = (0.5, 0, 0)  # blob 2: 0.5 and 0.5 -> 0.5
+    choice = choose_blob(labels, 3, pts, tips)
+    assert choice.label == 2 and choice.distance == pytest.approx(0.5)
+    beyond = choose_blob(labels, 3, pts, tips, max_distance=0.4)  # nothing within reach: no label, the distance stays
+    assert beyond.label == 0 and beyond.distance == pytest.approx(0.5)
+    no_blob = choose_blob(np.zeros_like(labels), 0, pts, tips)
+    assert no_blob.label == 0 and no_blob.distance == math.inf  # fingertips, but nothing moving
+    no_tips = choose_blob(labels, 3, pts, np.zeros_like(tips))
+    assert no_tips.label == 1 and math.isnan(no_tips.distance)  # unknown without fingertips
+    assert math.isnan(choose_blob(np.zeros_like(labels), 0, pts, np.zeros_like(tips)).distance)
 
 
 def test_choose_blob_is_robust_to_a_flying_fingertip_pixel_and_respects_max_distance():
@@ -369,5 +356,5 @@ def test_choose_blob_is_robust_to_a_flying_fingertip_pixel_and_respects_max_dist
     labels = np.zeros((1, 8), np.int32)
     pts[0, 5], labels[0, 5] = (0.01, 0.05, 0), 1
     pts[0, 7], labels[0, 7] = (0.0, 0.0, 1.9), 2
-    assert choose_blob(labels, 2, pts, tips) == 1
-    assert choose_blob(labels, 2, pts, tips, max_distance=0.03) == 0  # its median distance is about 0.05
+    assert choose_blob(labels, 2, pts, tips).label == 1
+    assert choose_blob(labels, 2, pts, tips, max_distance=0.03).label == 0  # its median distance is about 0.05

@@ -67,9 +67,9 @@ def test_median_filter_rejects_2d():
 # --- detect_interactions --------------------------------------------------------------------------------
 
 
-def raw(h: float = 0.1, min_duration_s: float = 0.0) -> InteractionParams:
-    """No filtering, so δ is exactly d_static - d_object."""
-    return InteractionParams(median_kernel=1, hysteresis_m=h, min_duration_s=min_duration_s)
+def raw(h: float = 0.1, min_duration_s: float = 0.0, merge_gap_s: float = 0.0) -> InteractionParams:
+    """No filtering and no merging, so δ is exactly d_static - d_object and every crossing counts."""
+    return InteractionParams(median_kernel=1, hysteresis_m=h, min_duration_s=min_duration_s, merge_gap_s=merge_gap_s)
 
 
 def detect(delta, params: InteractionParams, fps: float = 1.0, first_frame: int = 0):
@@ -140,6 +140,17 @@ def test_hand_absent_long_enough_closes():
     assert detect_interactions(d_static, d_object, 2.0, params, hand_present=hand_short) == [(1, 7)]
     with pytest.raises(ValueError):
         detect_interactions(d_static, d_object, 2.0, params, hand_present=hand[:-1])
+
+
+def test_short_gaps_merge():
+    # crossings give (1,2), (4,5), (9,9) at 1 fps; gaps of 1 frame (3) and 3 frames (6..8)
+    delta = [-1, 1, 1, -1, 1, 1, -1, -1, -1, 1]
+    assert detect(delta, raw()) == [(1, 2), (4, 5), (9, 9)]
+    assert detect(delta, raw(merge_gap_s=1.5)) == [(1, 5), (9, 9)]  # 1 s < 1.5 s merges, 3 s does not
+    assert detect(delta, raw(merge_gap_s=1.0)) == [(1, 2), (4, 5), (9, 9)]  # strictly shorter only
+    assert detect(delta, raw(merge_gap_s=3.5)) == [(1, 9)]
+    # merging happens before the duration filter: two 2-frame pieces make one 5-frame interaction
+    assert detect(delta, raw(merge_gap_s=1.5, min_duration_s=4.0)) == [(1, 5)]
 
 
 def test_long_runs_hand_values():
