@@ -272,11 +272,41 @@ def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, para
     if r > 0 and arm.any():
         kernel = np.ones((2 * r + 1, 2 * r + 1), dtype=np.uint8)
         removed = cv2.dilate(arm.view(np.uint8), kernel).view(bool)
-    objects = moving & ~removed & ~depth_edges(points, params.depth_edge_m)
+    edges = depth_edges(points, params.depth_edge_m)
+    objects = moving & ~removed & ~edges
     min_area = int(round(params.min_blob_fraction * h * w))
     labels, count = split_blobs(objects, min_area, params.connectivity)
     choice = choose_blob(labels, count, points, fingertip_mask(arm, params.fingertip_band), params.max_fingertip_distance_m)
-    return Candidate(labels == choice.label if choice.label else np.zeros((h, w), dtype=bool), choice.distance)
+    if not choice.label:
+        return Candidate(np.zeros((h, w), dtype=bool), choice.distance)
+    blob = labels == choice.label
+    return Candidate(blob | edge_neighbours(blob, moving & ~removed & edges, points, params.depth_edge_m), choice.distance)
+
+
+def edge_neighbours(blob: np.ndarray, allowed: np.ndarray, points: np.ndarray, max_gap: float) -> np.ndarray:
+    """The ``allowed`` pixels 4-adjacent to ``blob`` whose point is within ``max_gap`` metres of that neighbour's.
+
+    Cutting blobs at depth edges (:func:`depth_edges`) takes the object's own outline with it, a ring of
+    one pixel (10 % of a 2000-pixel object); this gives back the outline pixels on the object's side of
+    each edge, not those across it.
+
+    Args:
+        blob: (h,w) bool; allowed: (h,w) bool candidates to add; points: (h,w,3) world points, NaN without depth.
+
+    Returns:
+        (h,w) bool, disjoint from ``blob``.
+    """
+    out = np.zeros(blob.shape, bool)
+    with np.errstate(invalid="ignore"):
+        for axis in (0, 1):
+            n = blob.shape[axis]
+            a, b = [slice(None)] * 2, [slice(None)] * 2
+            a[axis], b[axis] = slice(0, n - 1), slice(1, n)
+            a, b = tuple(a), tuple(b)
+            close = np.sqrt(((points[a] - points[b]) ** 2).sum(axis=2)) <= max_gap
+            out[a] |= blob[b] & allowed[a] & close  # the pixel before a blob pixel
+            out[b] |= blob[a] & allowed[b] & close  # the pixel after one
+    return out & ~blob
 
 
 def fingertip_static_distance(distance: np.ndarray, fingertips: np.ndarray) -> float:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
 
-from pickscan_tasks.candidates import candidate_mask, choose_blob, fingertip_mask, fingertip_static_distance, split_blobs
+from pickscan_tasks.candidates import candidate_mask, choose_blob, depth_edges, edge_neighbours, fingertip_mask, fingertip_static_distance, split_blobs
 from pickscan_tasks.config import CandidateParams
 
 NAN = np.nan
@@ -358,3 +358,26 @@ def test_choose_blob_is_robust_to_a_flying_fingertip_pixel_and_respects_max_dist
     pts[0, 7], labels[0, 7] = (0.0, 0.0, 1.9), 2
     assert choose_blob(labels, 2, pts, tips).label == 1
     assert choose_blob(labels, 2, pts, tips, max_distance=0.03).label == 0  # its median distance is about 0.05
+
+
+# --- edge_neighbours -------------------------------------------------------------------------------------
+
+
+def test_edge_neighbours_restore_the_objects_outline_not_the_far_side():
+    # one row: the object at z = 1 m (pixels 0..3), the wall behind at z = 2 m (4..7), both moving
+    pts = np.zeros((1, 8, 3), np.float32)
+    pts[0, :, 0] = np.arange(8) * 0.01
+    pts[0, :, 2] = [1, 1, 1, 1, 2, 2, 2, 2]
+    edges = depth_edges(pts, 0.03)
+    assert edges[0].tolist() == [0, 0, 0, 1, 1, 0, 0, 0]  # both sides of the 1 m step
+    blob = np.zeros((1, 8), bool)
+    blob[0, :3] = True  # what survives the cut
+    restored = edge_neighbours(blob, edges, pts, 0.03)
+    assert restored[0].tolist() == [0, 0, 0, 1, 0, 0, 0, 0]  # pixel 3 (0.01 m from 2), never 4 (across)
+    # vertical neighbours too, and only allowed pixels
+    col = np.transpose(pts, (1, 0, 2)).copy()
+    assert edge_neighbours(blob.T.copy(), edges.T.copy(), col, 0.03)[:, 0].tolist() == [0, 0, 0, 1, 0, 0, 0, 0]
+    assert not edge_neighbours(blob, np.zeros_like(edges), pts, 0.03).any()
+    # NaN neighbours are never close
+    pts[0, 3] = np.nan
+    assert not edge_neighbours(blob, edges, pts, 0.03).any()
