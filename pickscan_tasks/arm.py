@@ -126,9 +126,6 @@ OBJECT_SHARE = 0.2
 #: Rate (frames per second) at which the learning window is sampled.
 LEARN_FPS = 10.0
 
-#: A further arm region must have at least this fraction of the largest one's area.
-SECOND_ARM_FRACTION = 0.3
-
 _CLOSE = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 _GROUP = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
 
@@ -155,9 +152,10 @@ def appearance_arm_mask(rgb: np.ndarray, distance: np.ndarray, model: ColourMode
     n, labels = cv2.connectedComponents(groups.astype(np.uint8), connectivity=8)
     area = np.bincount(labels[candidate], minlength=n)
     area[0] = 0
-    # One person's arms: the largest region and any other of comparable size (a second hand), not stray
-    # arm-coloured patches, which would also mislead the fingertip band (the top rows of the mask).
-    keep = (area >= int(round(params.min_area_fraction * h * w))) & (area >= SECOND_ARM_FRACTION * area.max())
+    # Every region of arm size counts: a hand wrapped around a held object is often cut off from its sleeve
+    # by the object (keeping only regions comparable to the largest lost it: arm IoU 0.877 -> 0.882 on
+    # paper-1 s0 and 0.858 -> 0.865 on paper-2 s0 without that rule, precision unchanged at 0.997/0.993).
+    keep = area >= int(round(params.min_area_fraction * h * w))
     arm = candidate & keep[labels]
     # A depth-less colour blob alone is not an arm: require real moving pixels in it.
     with np.errstate(invalid="ignore"):
