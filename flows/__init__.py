@@ -9,3 +9,6 @@ import os
 
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DO_NOT_TRACK", "1")
+# The temporary server gets 20 s to start by default; on two busy cores it took longer and the run failed
+# with "Timed out while attempting to connect to ephemeral Prefect API server" before doing anything.
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")

@@ -12,8 +12,8 @@ Conventions:
 Deliberate differences from the research code (method reference §4):
     * a blob without any 3D point never wins the closest-blob choice (Open3D returned distance 0 for an empty
       target, so such blobs won automatically);
-    * ``d_object`` is the nearest blob's distance even beyond reach (where the candidate is empty), +inf with
-      no blob at all, never the research code's 0 for an empty candidate (which faked interactions);
+    * an empty candidate gives ``d_object = +inf`` ("nothing within reach"), never the research code's 0
+      (which faked interactions);
     * a fingertip band thinner than one row still keeps the arm's top row (the research code's fingertip mask
       was empty for an arm at most 10 rows tall, which sent the frame to the "no fingertips" fallback);
     * the arm mask is dilated before removal, because its edge pixels mix arm and object depth.
@@ -240,9 +240,8 @@ class Candidate(NamedTuple):
 
     Attributes:
         mask: (h, w) bool, the chosen blob; all False when no blob qualifies.
-        d_object: metres, the nearest blob's median fingertip distance (:attr:`BlobChoice.distance`), even
-            when that blob is beyond reach and not chosen: a put-down object the hand moved away from is far
-            from the fingertips, which ends the interaction. +inf without any blob, NaN without fingertips.
+        d_object: metres, the chosen blob's median fingertip distance (:attr:`BlobChoice.distance`); +inf
+            when no blob is within reach (``max_fingertip_distance_m``), NaN without fingertip points.
     """
 
     mask: np.ndarray
@@ -278,7 +277,10 @@ def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, para
     labels, count = split_blobs(objects, min_area, params.connectivity)
     choice = choose_blob(labels, count, points, fingertip_mask(arm, params.fingertip_band), params.max_fingertip_distance_m)
     if not choice.label:
-        return Candidate(np.zeros((h, w), dtype=bool), choice.distance)
+        # Nothing within reach reads as +inf, not as the distance of a blob further away: that blob is often
+        # not the held object but, say, the table where it stood, while the hand hides the object itself
+        # (paper-1 s0: 0.3 m for a second mid-interaction, which closed it).
+        return Candidate(np.zeros((h, w), dtype=bool), float("nan") if np.isnan(choice.distance) else float("inf"))
     blob = labels == choice.label
     return Candidate(blob | edge_neighbours(blob, moving & ~removed & edges, points, params.depth_edge_m), choice.distance)
 

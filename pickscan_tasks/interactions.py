@@ -91,15 +91,14 @@ def detect_interactions(
 
     Two further close rules end an interaction after the object is put down, when the candidate is gone:
 
-    * ``d_object = +inf`` (fingertips seen, no moving blob at all: the object is hidden or there is none)
-      is read as "no object within ``reach_m``", so ``d_static - reach_m`` bounds δ from above: such a sample
-      closes when that bound is below ``-hysteresis_m`` (the fingertips are nearer the scene than a held
-      object could be) and never opens;
+    * ``d_object = +inf`` (fingertips seen, no object within ``reach_m``) says only ``d_object > reach_m``, so
+      ``d_static - reach_m`` bounds δ from above: such a sample closes when that bound is below
+      ``-hysteresis_m`` (the fingertips are nearer the scene than any object could be) and never opens;
     * a run of at least ``params.hand_absent_s`` seconds without a hand (``hand_present`` False) closes.
 
     Args:
         d_static: (T',) metres, fingertips to the initial cloud, for frames ``first_frame ..``; NaN = unknown.
-        d_object: (T',) metres, fingertips to the nearest moving blob, same frames; +inf = no blob.
+        d_object: (T',) metres, fingertips to the candidate object, same frames; +inf = nothing within reach.
         fps: frames per second of the capture (> 0).
         params: median kernel, hysteresis (metres), minimum duration and hand absence (seconds).
         first_frame: capture index of the signals' first sample (typically the static-phase end).

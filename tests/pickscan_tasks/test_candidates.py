@@ -274,7 +274,7 @@ def test_candidate_excludes_dilated_arm_and_keeps_nearest_blob():
     # d_object: fingertips (row 10, cols 8..11) to the object's nearest row 8 in the same column: 0.02 m
     assert candidate_mask(moving, arm, pts, params).d_object == pytest.approx(0.02)
     out_of_reach = candidate_mask(moving, arm, pts, params.model_copy(update={"max_fingertip_distance_m": 0.015}))
-    assert not out_of_reach.mask.any() and out_of_reach.d_object == pytest.approx(0.02)
+    assert not out_of_reach.mask.any() and out_of_reach.d_object == math.inf
 
 
 def test_candidate_without_dilation_keeps_row_next_to_arm():
