@@ -116,7 +116,10 @@ def main() -> None:
         r = evaluate(scan, out / scan.name)
         t = r["timings"]
         step_s = sum(v.get("compute_s") or 0 for k, v in t.items() if k not in ("ingest", "total"))
+        step_cpu = sum(v.get("cpu_s") or 0 for k, v in t.items() if k not in ("ingest", "total"))
         r["steps_fps"] = r["frames"] / max(step_s, 1e-9)
+        # what two free cores would give if the steps kept both busy: frames / (CPU seconds / 2)
+        r["steps_fps_cpu"] = r["frames"] / max(step_cpu / 2, 1e-9)
         r["command_fps"] = r["frames"] / measured["seconds"]
         r["peak_rss_mb"] = measured["peak_rss_mb"]
         rows.append((scan.name, r))
@@ -137,6 +140,13 @@ def main() -> None:
             if k not in ("total",) and v.get("compute_s" if k != "ingest" else "seconds"):
                 steps.setdefault(k, []).append(r["frames"] / (v.get("compute_s") or v["seconds"]))
     print("frames/s per step (median over scans): " + ", ".join(f"{k} {statistics.median(v):.0f}" for k, v in steps.items()))
+    cpu_steps = {}
+    for _, r in rows:
+        for k, v in r["timings"].items():
+            if k not in ("total", "ingest") and v.get("cpu_s"):
+                cpu_steps.setdefault(k, []).append(r["frames"] / (v["cpu_s"] / 2))
+    print("frames/s per step from CPU time, frames / (cpu_s / 2) (median over scans): " + ", ".join(f"{k} {statistics.median(v):.0f}" for k, v in cpu_steps.items()))
+    print(f"steps 2-9 from CPU time: {statistics.median(r['steps_fps_cpu'] for _, r in rows):.0f} frames/s median (load average now {os.getloadavg()[0]:.1f})")
     print(f"steps 2-9 frames/s median {statistics.median(r['steps_fps'] for _, r in rows):.0f} (target >= 150); whole command median {statistics.median(r['command_fps'] for _, r in rows):.0f} frames/s; peak RSS max {max(r['peak_rss_mb'] for _, r in rows):.0f} MB")
     (out / "discovery-benchmark.json").write_text(json.dumps({n: r for n, r in rows}, indent=2, default=float))
 

@@ -45,6 +45,7 @@ class _Steps:
         self.timings[group] = {
             "seconds": round(time.perf_counter() - started, 3),
             "compute_s": store.root[group].attrs.get("compute_s"),
+            "cpu_s": store.root[group].attrs.get("cpu_s"),
             "cached": state.is_completed() and state.name == "Cached",
             "frames": store.num_frames,
         }

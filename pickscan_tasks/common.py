@@ -65,9 +65,11 @@ def writing_step(store_path: str, step: str, params: dict, fingerprint: str) -> 
     store = ScanStore.open(Path(store_path))
     group = store.begin_step(step, params=params, input_fingerprint=fingerprint)
     extra: dict = {}
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     yield store, group, extra
-    store.mark_complete(step, compute_s=round(time.perf_counter() - started, 3), **extra)
+    # cpu_s: the process's CPU time over the step (all threads); on a machine shared with other work the
+    # wall time grows with the load, the CPU time much less.
+    store.mark_complete(step, compute_s=round(time.perf_counter() - started, 3), cpu_s=round(time.process_time() - cpu_started, 3), **extra)
 
 
 def frame_chunks(store: ScanStore, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, int]]:
