@@ -6,8 +6,9 @@ object's centre).
 
 The arm is built from capsules (upper arm and forearm in a sleeve, bare wrist, four two-segment fingers
 and a two-segment thumb) and one flattened ellipsoid (the palm). The shoulder hangs below and to the right
-of the camera, so the forearm always enters the image from its bottom edge. The elbow comes from
-two-link inverse kinematics (upper arm 0.30 m, forearm 0.27 m, elbow dropped down and outwards).
+of the camera (never less than 0.20 m above the table top), so the forearm always enters the image from its
+bottom edge. The elbow comes from two-link inverse kinematics (upper arm 0.30 m, forearm 0.27 m, elbow
+dropped down and outwards, but kept 0.08 m above the table top).
 
 Grasp: a top grasp. The palm rests 3 mm above the object's top, the four fingers reach over the far side
 and the thumb holds the near side (the side facing the camera), so fingers occlude part of the object.
@@ -26,10 +27,15 @@ from scipy.spatial.transform import Rotation
 from pickscan_tasks.synth.camera import UP, CameraPath, horizontal, viewpoint
 from pickscan_tasks.synth.config import SceneConfig
 from pickscan_tasks.synth.motion import RotationTrack, VectorTrack, look_at, min_jerk_duration, poses
-from pickscan_tasks.synth.scene import SceneObject, find_free_spot, footprint, _region
+from pickscan_tasks.synth.scene import TABLE_TOP, SceneObject, find_free_spot, footprint, _region
 from storage.errors import ScanInputError
 
 UPPER_ARM, FOREARM = 0.30, 0.27
+
+#: The shoulder and the elbow stay at least this far above the table top (metres): with the camera held low
+#: over the table, the shoulder hanging below it and the elbow dropped further put the upper arm under the
+#: table top, and the rendered arm ended mid-image at the table instead of reaching the image border.
+SHOULDER_CLEARANCE, ELBOW_CLEARANCE = 0.20, 0.08
 SKIN, SLEEVE = 0, 1
 
 
@@ -213,7 +219,14 @@ def arm_pose(wrist_pose: np.ndarray, shape: HandShape, closure: float, shoulder:
     R, W = wrist_pose[:3, :3], wrist_pose[:3, 3]
     fingers = shape.fingers(closure) @ R.T + W
     right = cam_pose[:3, 0] * np.array([1, 0, 1.0])
-    E = elbow_position(shoulder, W, -UP + 0.7 * right / max(np.linalg.norm(right), 1e-9))
+    right = right / max(np.linalg.norm(right), 1e-9)
+    shoulder = shoulder.copy()
+    shoulder[1] = max(shoulder[1], TABLE_TOP + SHOULDER_CLEARANCE)
+    E = elbow_position(shoulder, W, -UP + 0.7 * right)
+    for prefer in (right, UP):  # an elbow under the table swings out sideways, or up if that is not enough
+        if E[1] >= TABLE_TOP + ELBOW_CLEARANCE:
+            break
+        E = elbow_position(shoulder, W, prefer)
     cuff = E + 0.6 * (W - E)
     p0 = [shoulder, E, cuff - 0.01 * (W - E), W]
     p1 = [E, cuff, W + 0.012 * R[:, 0], R @ shape.palm_centre + W - 0.02 * R[:, 0]]
