@@ -140,6 +140,89 @@ def _print_discovery(run_dir: Path, discovery: dict) -> None:
     console.print(f"{total['frames']} frames in {total['seconds']:.1f} s ({total['frames'] / max(total['seconds'], 1e-9):.0f} frames/s), {cached} step(s) from the cache; outputs in {run_dir}")
 
 
+def _print_results(results: Path) -> None:
+    rows = _read_csv(results / "results.csv")
+    table = Table(title=f"{results}: results.csv, per_object.csv, results.md")
+    columns = {"scene": "scene", "method": "method", "false_positives": "FP", "precision": "prec.", "recall": "recall", "mask_iou": "mask IoU", "chamfer_cm": "CD cm", "interaction_tiou": "tIoU", "runtime_s": "run s"}
+    for header in columns.values():
+        table.add_column(header, justify="right")
+    for r in rows:
+        table.add_row(r["scene"], r["method"], *[f"{float(r[c]):.3g}" if r[c] else "–" for c in list(columns)[2:]])
+    console.print(table)
+
+
+def _read_csv(path: Path) -> list[dict]:
+    import csv
+
+    with open(path, newline="", encoding="utf-8") as f:
+        return list(csv.DictReader(f))
+
+
+MethodsOpt = Annotated[str, typer.Option("--methods", help="Comma-separated: ours, oracle-mask (true masks instead of discovery), gt-arm (true arm masks).")]
+UntilOpt = Annotated[Optional[str], typer.Option(help="Last stage of each run (default: the last there is).")]
+
+
+@app.command("eval")
+def eval_(
+    dataset: Annotated[Path, typer.Argument(help="A folder of scan folders (each with scan.r3d and gt.zarr, e.g. `pickscan synth` outputs), or one.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Results folder: runs/, results.csv, per_object.csv, results.md.")],
+    methods: MethodsOpt = "ours,oracle-mask,gt-arm",
+    config: ConfigOpt = None,
+    set_: SetOpt = [],
+    until: UntilOpt = None,
+) -> None:
+    """Run every method on every scan with ground truth and score it: the paper's results table."""
+    cfg = _load(config, set_)
+    from flows.evaluate import evaluate, parse_methods
+    from flows.process_scan import STAGES
+    from storage.errors import ScanInputError
+
+    try:
+        chosen = parse_methods(methods)
+    except ScanInputError as exc:
+        _fail(str(exc))
+    _run_guarded(evaluate, dataset, out, chosen, cfg, until or STAGES[-1])
+    _print_results(out)
+
+
+@app.command()
+def benchmark(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder: scans/<preset>-s<seed>/ (generated, reused when finished) and results/.")],
+    presets: Annotated[str, typer.Option(help="Comma-separated presets; paper-* get every seed, others the first.")] = "paper-1,paper-2,paper-3,lego-grid,clutter,twice",
+    seeds: Annotated[str, typer.Option(help="Comma-separated seeds.")] = "0,1,2",
+    frames: Annotated[Optional[int], typer.Option("--frames", min=1, help="Shorten every capture to this many frames.")] = None,
+    methods: MethodsOpt = "ours,oracle-mask,gt-arm",
+    config: ConfigOpt = None,
+    set_: SetOpt = [],
+    until: UntilOpt = None,
+    workers: Annotated[Optional[int], typer.Option("--workers", min=1, help="Rendering processes per capture.")] = None,
+) -> None:
+    """Generate the developer benchmark (synthetic scans with ground truth) and evaluate it."""
+    cfg = _load(config, set_)
+    from flows.benchmark import benchmark_plan
+    from flows.benchmark import benchmark as benchmark_flow
+    from flows.evaluate import parse_methods
+    from flows.process_scan import STAGES
+    from pickscan_tasks.synth.config import PRESETS
+    from storage.errors import ScanInputError
+
+    try:
+        names = tuple(p.strip() for p in presets.split(",") if p.strip())
+        unknown = [p for p in names if p not in PRESETS]
+        if unknown:
+            raise ScanInputError("--presets", f"unknown preset(s) {', '.join(unknown)}; choose from {', '.join(PRESETS)}")
+        try:
+            seed_list = tuple(int(s) for s in seeds.split(",") if s.strip())
+        except ValueError:
+            raise ScanInputError("--seeds", f"{seeds!r}: expected comma-separated integers") from None
+        plan = benchmark_plan(names, seed_list)
+        chosen = parse_methods(methods)
+    except ScanInputError as exc:
+        _fail(str(exc))
+    _run_guarded(benchmark_flow, out, plan, frames, chosen, cfg, until or STAGES[-1], workers)
+    _print_results(out / "results")
+
+
 @app.command()
 def info(
     store: Annotated[Path, typer.Argument(help="A scan store made by `pickscan ingest`.")],

@@ -202,6 +202,18 @@ class BestFrameParams(Section):
     """Consecutive candidate masks with IoU above this are stable (reference: 0.75)."""
 
 
+class EvaluationParams(Section):
+    """Scoring a run against ground truth (``pickscan eval``); no processing step reads it."""
+
+    min_mask_iou: float = Field(0.5, gt=0, le=1)
+    """A detection matches a true object when their mask IoU, averaged over the frames where either is non-empty,
+    is at least this (issue 7: 0.5, the usual detection threshold)."""
+
+    min_temporal_iou: float = Field(0.5, gt=0, le=1)
+    """A detected interaction matches a true one when their temporal IoU is at least this (the discovery
+    benchmark's threshold, 0.5)."""
+
+
 class PickScanConfig(Section):
     """Every parameter of a run, by stage."""
 
@@ -231,6 +243,9 @@ class PickScanConfig(Section):
 
     best_frame: BestFrameParams = BestFrameParams()
     """Best-frame selection."""
+
+    evaluation: EvaluationParams = EvaluationParams()
+    """Scoring against ground truth."""
 
 
 class ConfigError(ValueError):

@@ -14,26 +14,39 @@ def temporal_iou(a: tuple[int, int], b: tuple[int, int]) -> float:
     return max(0, inter) / union
 
 
+def match_one_to_one(score: np.ndarray, min_score: float) -> list[tuple[int, int]]:
+    """One-to-one matching (Hungarian) of D detections to K true things on a (D,K) score, e.g. an IoU.
+
+    Scores below ``min_score`` or not finite (NaN: the pair was never comparable) count as zero, so the
+    assignment maximises the total score of the admissible pairs only and a sub-threshold pair never takes a
+    detection away from an admissible one. Of tied assignments, scipy's deterministic choice is kept.
+
+    Returns:
+        The matched ``(detection index, truth index)`` pairs, each with ``score >= min_score``, by detection.
+    """
+    score = np.asarray(score, dtype=np.float64)
+    if score.ndim != 2:
+        raise ValueError(f"score must be (D,K), got shape {score.shape}")
+    if score.size == 0:
+        return []
+    admissible = np.isfinite(score) & (score >= min_score)
+    rows, cols = linear_sum_assignment(-np.where(admissible, score, 0.0))
+    return [(int(r), int(c)) for r, c in zip(rows, cols) if admissible[r, c]]
+
+
 def match_intervals(found: list[tuple[int, int]], truth: list[tuple[int, int]], min_iou: float = 0.5) -> tuple[list[float], int]:
-    """One-to-one matching (Hungarian, on temporal IoU) of found intervals to true ones.
+    """One-to-one matching (:func:`match_one_to_one` on temporal IoU) of found intervals to true ones.
 
     Returns:
         (for each true interval the temporal IoU of its match, 0 when unmatched; the number of found intervals
         matched to nothing with IoU >= ``min_iou``, i.e. spurious detections).
     """
-    if not truth:
-        return [], len(found)
-    if not found:
-        return [0.0] * len(truth), 0
-    iou = np.array([[temporal_iou(f, t) for t in truth] for f in found])
-    rows, cols = linear_sum_assignment(-iou)
+    iou = np.array([[temporal_iou(f, t) for t in truth] for f in found]).reshape(len(found), len(truth))
     per_truth = [0.0] * len(truth)
-    matched = 0
-    for r, c in zip(rows, cols):
-        if iou[r, c] >= min_iou:
-            per_truth[c] = float(iou[r, c])
-            matched += 1
-    return per_truth, len(found) - matched
+    pairs = match_one_to_one(iou, min_iou)
+    for r, c in pairs:
+        per_truth[c] = float(iou[r, c])
+    return per_truth, len(found) - len(pairs)
 
 
 def masks_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -1,0 +1,140 @@
+"""The evaluation flow: every method on every scan of a dataset with ground truth, scored, tabulated."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+from prefect import flow
+from prefect.artifacts import create_markdown_artifact, create_table_artifact
+
+from flows.ingest import ingest_flow
+from flows.process_scan import STAGES, _Steps, process_scan
+from pickscan_tasks.config import PickScanConfig, dump_config
+from pickscan_tasks.evaluation import OBJECT_COLUMNS, RESULT_COLUMNS, ChamferFn, mean_row, score_run_task
+from pickscan_tasks.oracle import STEP as ORACLE_STEP
+from pickscan_tasks.oracle import oracle_seeds_task
+from pickscan_tasks.results_tables import results_markdown, write_csv
+from storage.errors import ScanInputError
+from storage.ground_truth import GroundTruth
+
+#: ``ours``: the method with its configuration; ``oracle-mask``: true masks in each handled object's clearest
+#: frame instead of discovery (SAM*'s analogue); ``gt-arm``: ours with the ground-truth arm masks.
+METHODS = ("ours", "oracle-mask", "gt-arm")
+
+#: The chamfer measure (metres) of the reconstruction issue; until it is merged, chamfer stays NaN ("–").
+CHAMFER_M: ChamferFn | None = None
+
+
+def is_scan_folder(path: Path) -> bool:
+    """A generator output: ``scan.r3d`` and ``gt.zarr`` side by side."""
+    return (path / "scan.r3d").is_file() and (path / "gt.zarr" / "zarr.json").is_file()
+
+
+def find_scans(dataset: Path, only: tuple[str, ...] | None = None) -> list[Path]:
+    """The scan folders of ``dataset`` (its sub-folders, by name, or ``dataset`` itself when it is one),
+    restricted to the names in ``only`` when given."""
+    dataset = Path(dataset)
+    if not dataset.is_dir():
+        raise ScanInputError(dataset, "is not a folder of scans")
+    if is_scan_folder(dataset):
+        return [dataset]
+    scans = sorted(p for p in dataset.iterdir() if p.is_dir() and is_scan_folder(p) and (only is None or p.name in only))
+    if not scans:
+        raise ScanInputError(dataset, "holds no scan folder (a folder with scan.r3d and gt.zarr)")
+    return scans
+
+
+def parse_methods(text: str) -> tuple[str, ...]:
+    """``"ours,gt-arm"`` -> ``("ours", "gt-arm")``; unknown or repeated names are a one-line error."""
+    names = tuple(m.strip() for m in text.split(",") if m.strip())
+    unknown = [m for m in names if m not in METHODS]
+    if unknown or not names or len(set(names)) != len(names):
+        raise ScanInputError("--methods", f"{text!r}: give distinct names from {', '.join(METHODS)}")
+    return names
+
+
+def method_config(method: str, scan_dir: Path, config: PickScanConfig) -> PickScanConfig:
+    """The configuration a method runs with: ``gt-arm`` swaps in the scan's ground-truth arm masks."""
+    if method == "gt-arm":
+        arm = config.arm.model_copy(update={"backend": "gt", "gt_path": Path(scan_dir) / "gt.zarr"})
+        return config.model_copy(update={"arm": arm})
+    return config
+
+
+def run_oracle_mask(scan_dir: Path, run_dir: Path, config: PickScanConfig) -> None:
+    """The ``oracle-mask`` run: ingest, then the true seeds (store group ``oracle_seeds``) instead of discovery.
+
+    The seeds are what tracking (issue 5) starts from in place of discovery's best-frame masks; that step and
+    reconstruction (issue 6) are to be called here, on ``seeds``, once they are merged. Until then the run
+    has no objects and its mask and chamfer figures are "–".
+    """
+    run_dir.mkdir(parents=True, exist_ok=True)
+    dump_config(config, run_dir / "params.yaml")
+    started = time.perf_counter()
+    inp = ingest_flow(Path(scan_dir) / "scan.r3d", run_dir / "scan.zarr", config.ingest, overwrite=True)
+    step = _Steps(inp.store)
+    step.timings["ingest"] = {"seconds": round(time.perf_counter() - started, 3)}
+    gt_path = Path(scan_dir) / "gt.zarr"
+    truth = GroundTruth.open(gt_path)
+    step(oracle_seeds_task, ORACLE_STEP, (inp,), str(gt_path), truth.interactions.tolist())
+    step.timings["total"] = {"seconds": round(time.perf_counter() - started, 3), "frames": truth.num_frames}
+    (run_dir / "timings.json").write_text(json.dumps(step.timings, indent=2) + "\n")
+
+
+def _plain(row: dict) -> dict:
+    """NaN -> None, for JSON artifacts."""
+    return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()}
+
+
+@flow(name="evaluate", flow_run_name="evaluate {dataset}")
+def evaluate(dataset: Path, out: Path, methods: tuple[str, ...] = METHODS, config: PickScanConfig = PickScanConfig(), until: str = STAGES[-1], only: tuple[str, ...] | None = None) -> list[dict]:
+    """Run (or reuse from the cache) every method on every scan of ``dataset`` and score it against its ground truth.
+
+    Writes into ``out``: ``runs/<scene>/<method>/`` (each method's run folder), ``results.csv`` (a row per scan
+    and method, then a ``mean`` row per method), ``per_object.csv`` (a row per true handled object, scan and
+    method) and ``results.md`` (the paper's table layout beside its published numbers); publishes the tables
+    as the Prefect artifacts ``eval-results``, ``eval-per-object`` and ``eval-table``.
+
+    Args:
+        dataset: a folder of scan folders (generator outputs: ``scan.r3d``, ``gt.zarr``, ``meshes/``), or one.
+        out: the results folder (created).
+        methods: any of :data:`METHODS`.
+        config: the method's parameters (``evaluation`` holds the matching thresholds).
+        until: the last stage of ``process_scan`` to run (default: the last there is).
+        only: evaluate only the scan folders of these names.
+
+    Returns:
+        The rows of ``results.csv``.
+    """
+    if until not in STAGES:
+        raise ScanInputError("--until", f"stage {until!r} is not available; choose one of {', '.join(STAGES)}")
+    scans = find_scans(dataset, only)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, object_rows = [], []
+    for scan_dir in scans:
+        scene = scan_dir.name
+        for method in methods:
+            run_dir = out / "runs" / scene / method
+            cfg = method_config(method, scan_dir, config)
+            started = time.perf_counter()
+            if method == "oracle-mask":
+                run_oracle_mask(scan_dir, run_dir, cfg)
+            else:
+                process_scan(scan_dir / "scan.r3d", run_dir, cfg, until)
+            wall_s = time.perf_counter() - started
+            scores = score_run_task(scan_dir / "gt.zarr", run_dir, cfg.evaluation, oracle=method == "oracle-mask", chamfer_m=CHAMFER_M)
+            rows.append({"scene": scene, "method": method, **scores.row, "wall_s": round(wall_s, 3)})
+            object_rows += [{"scene": scene, "method": method, **o} for o in scores.objects]
+    rows += [mean_row(rows, method) for method in methods]
+    write_csv(out / "results.csv", rows, RESULT_COLUMNS)
+    write_csv(out / "per_object.csv", object_rows, OBJECT_COLUMNS)
+    markdown = results_markdown(rows, dataset=str(dataset), methods=methods)
+    (out / "results.md").write_text(markdown, encoding="utf-8")
+    create_table_artifact(key="eval-results", table=[_plain(r) for r in rows], description=f"Results per scan and method on {dataset}")
+    create_table_artifact(key="eval-per-object", table=[_plain(r) for r in object_rows] or [dict.fromkeys(OBJECT_COLUMNS)], description=f"Per true object on {dataset}")
+    create_markdown_artifact(key="eval-table", markdown=markdown, description=f"The paper's table layout on {dataset}")
+    return rows
