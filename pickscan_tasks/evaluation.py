@@ -43,13 +43,13 @@ ChamferFn = Callable[[TexturedMesh, TexturedMesh], float]
 
 #: Columns of ``results.csv``, in order.
 RESULT_COLUMNS = (
-    "scene", "method", "level", "true_objects", "detections", "true_positives", "false_positives",
+    "scene", "method", "level", "true_objects", "true_interactions", "detections", "true_positives", "false_positives",
     "precision", "recall", "mask_iou", "chamfer_cm", "interaction_tiou", "runtime_s", "wall_s", "frames",
 )
 #: Columns of ``per_object.csv``, in order (one row per true handled object, scan and method).
 OBJECT_COLUMNS = ("scene", "method", "object", "name", "interactions", "detection", "mask_iou", "chamfer_cm", "interaction_tiou")
 #: Columns averaged into a method's ``mean`` row (over scans, NaN skipped).
-MEAN_COLUMNS = ("true_objects", "detections", "true_positives", "false_positives", "precision", "recall", "mask_iou", "chamfer_cm", "interaction_tiou", "runtime_s", "wall_s", "frames")
+MEAN_COLUMNS = ("true_objects", "true_interactions", "detections", "true_positives", "false_positives", "precision", "recall", "mask_iou", "chamfer_cm", "interaction_tiou", "runtime_s", "wall_s", "frames")
 
 
 def handled_objects(interactions: np.ndarray) -> list[int]:
@@ -283,6 +283,7 @@ def score_run(truth: GroundTruth, run_dir: Path, params: EvaluationParams, *, or
     row = {
         "level": level,
         "true_objects": len(handled),
+        "true_interactions": len(true_spans),
         "detections": math.nan if oracle else counts.detections,
         "true_positives": math.nan if oracle else counts.true_positives,
         "false_positives": math.nan if oracle else counts.false_positives,

@@ -91,7 +91,7 @@ def test_mean_row_skips_nan():
         {"scene": "b", "method": "ours", "level": "objects", "precision": NAN, "recall": 0.0, "chamfer_cm": NAN},
         {"scene": "a", "method": "gt-arm", "level": "objects", "precision": 0.0, "recall": 0.0, "chamfer_cm": 2.0},
     ]
-    rows = [r | {c: 1.0 for c in ("true_objects", "detections", "true_positives", "false_positives", "mask_iou", "interaction_tiou", "runtime_s", "wall_s", "frames")} for r in rows]
+    rows = [r | {c: 1.0 for c in ("true_objects", "true_interactions", "detections", "true_positives", "false_positives", "mask_iou", "interaction_tiou", "runtime_s", "wall_s", "frames")} for r in rows]
     mean = mean_row(rows, "ours")
     assert mean["scene"] == "mean" and mean["precision"] == 0.5 and mean["recall"] == 0.5 and math.isnan(mean["chamfer_cm"])
 
@@ -171,7 +171,7 @@ def test_objects_level_scores(tmp_path):
     write_objects(run)
     scores = score_run(truth, run, EvaluationParams(), chamfer_m=vertex_chamfer_m)
     row = scores.row
-    assert row["level"] == "objects" and row["true_objects"] == 2
+    assert row["level"] == "objects" and row["true_objects"] == row["true_interactions"] == 2
     assert (row["detections"], row["true_positives"], row["false_positives"]) == (3, 2, 1)
     assert row["precision"] == pytest.approx(2 / 3) and row["recall"] == 1.0
     assert row["mask_iou"] == pytest.approx((1 + 2 / 3) / 2)  # b: frames 2-3 only (0-1 both empty)
