@@ -241,6 +241,9 @@ def score_run(truth: GroundTruth, run_dir: Path, params: EvaluationParams, *, or
     if objects_doc is not None:
         detections = [o for o in objects_doc["objects"] if not o.get("suppressed")]
         store = zarr.open_group(str(run_dir / "scan.zarr"), mode="r")
+        for o in detections:
+            if f"objects/{o['id']}/mask" not in store:
+                raise ScanInputError(run_dir / "scan.zarr", f"objects.json lists object {o['id']}, the store has no objects/{o['id']}/mask")
         accumulator = MaskIoUAccumulator(len(detections), len(handled))
         step = int(truth.attrs.get("chunk_frames", 64))
         for a in range(0, truth.num_frames, step):

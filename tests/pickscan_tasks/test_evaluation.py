@@ -26,6 +26,7 @@ from pickscan_tasks.evaluation import (
     recon_to_truth,
     score_run,
 )
+from storage.errors import ScanInputError
 from storage.ground_truth import GroundTruth, GroundTruthWriter
 from storage.mesh_io import TexturedMesh, write_glb
 
@@ -207,3 +208,15 @@ def test_zero_detections_and_oracle(tmp_path):
     assert math.isnan(row["precision"]) and row["recall"] == 0.0 and row["false_positives"] == 0 and row["interaction_tiou"] == 0.0
     oracle = score_run(truth, tmp_path / "empty", EvaluationParams(), oracle=True).row
     assert oracle["level"] == "oracle" and all(math.isnan(oracle[c]) for c in ("false_positives", "precision", "recall", "mask_iou", "chamfer_cm", "interaction_tiou"))
+
+
+def test_an_object_without_masks_is_bad_input(tmp_path):
+    truth = write_truth(tmp_path / "scan")
+    run = tmp_path / "run"
+    write_discovery(run, [])
+    write_objects(run)
+    doc = json.loads((run / "objects.json").read_text())
+    doc["objects"].append(doc["objects"][0] | {"id": "9"})
+    (run / "objects.json").write_text(json.dumps(doc))
+    with pytest.raises(ScanInputError, match="objects.json lists object 9, the store has no objects/9/mask"):
+        score_run(truth, run, EvaluationParams())
