@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import zarr
 from prefect import task
 from prefect.cache_policies import NO_CACHE
 
@@ -202,6 +203,24 @@ def _object_poses(store, store_path: Path, object_id: str) -> np.ndarray:
     raise ScanInputError(store_path, f"object {object_id} has no poses")
 
 
+def detection_mask_ious(truth: GroundTruth, store: zarr.Group, store_path: Path, detection_ids: Sequence[str], handled: Sequence[int]) -> np.ndarray:
+    """(D,K) mean mask IoU of the tracked objects ``objects/<id>/mask`` of ``store`` against the true objects
+    ``handled`` (see :class:`MaskIoUAccumulator`), streamed chunk by chunk of the ground truth's frames."""
+    for i in detection_ids:
+        if f"objects/{i}/mask" not in store:
+            raise ScanInputError(store_path, f"objects.json lists object {i}, the store has no objects/{i}/mask")
+    accumulator = MaskIoUAccumulator(len(detection_ids), len(handled))
+    step = int(truth.attrs.get("chunk_frames", 64))
+    h, w = truth.instance.shape[1:]
+    for a in range(0, truth.num_frames, step):
+        b = min(a + step, truth.num_frames)
+        instance = np.asarray(truth.instance[a:b])
+        true_masks = np.stack([instance == k + 1 for k in handled]) if handled else np.zeros((0, b - a, h, w), bool)
+        found = np.stack([np.asarray(store[f"objects/{i}/mask"][a:b]) for i in detection_ids]) if detection_ids else np.zeros((0, b - a, h, w), bool)
+        accumulator.add(found, true_masks)
+    return accumulator.mean()
+
+
 @dataclass
 class ScanScores:
     """Scores of one run: its ``results.csv`` row and its ``per_object.csv`` rows (without scene/method)."""
@@ -221,8 +240,6 @@ def score_run(truth: GroundTruth, run_dir: Path, params: EvaluationParams, *, or
         oracle: the method was given the true objects (no detection figures, see the module docstring).
         chamfer_m: the chamfer measure (metres); None leaves chamfer NaN.
     """
-    import zarr
-
     run_dir = Path(run_dir)
     handled = handled_objects(truth.interactions)
     true_spans = [(int(a), int(b)) for _, a, b in truth.interactions]
@@ -241,18 +258,7 @@ def score_run(truth: GroundTruth, run_dir: Path, params: EvaluationParams, *, or
     if objects_doc is not None:
         detections = [o for o in objects_doc["objects"] if not o.get("suppressed")]
         store = zarr.open_group(str(run_dir / "scan.zarr"), mode="r")
-        for o in detections:
-            if f"objects/{o['id']}/mask" not in store:
-                raise ScanInputError(run_dir / "scan.zarr", f"objects.json lists object {o['id']}, the store has no objects/{o['id']}/mask")
-        accumulator = MaskIoUAccumulator(len(detections), len(handled))
-        step = int(truth.attrs.get("chunk_frames", 64))
-        for a in range(0, truth.num_frames, step):
-            b = min(a + step, truth.num_frames)
-            instance = np.asarray(truth.instance[a:b])
-            true_masks = np.stack([instance == k + 1 for k in handled]) if handled else np.zeros((0, b - a, *instance.shape[1:]), bool)
-            found_masks = np.stack([np.asarray(store[f"objects/{o['id']}/mask"][a:b]) for o in detections]) if detections else np.zeros((0, *true_masks.shape[1:]), bool)
-            accumulator.add(found_masks, true_masks)
-        mask_iou = accumulator.mean()
+        mask_iou = detection_mask_ious(truth, store, run_dir / "scan.zarr", [str(o["id"]) for o in detections], handled)
         pairs = match_one_to_one(mask_iou, params.min_mask_iou)
         mask_of_object = matched_values(mask_iou, pairs, len(handled))
         for d, j in pairs:
