@@ -102,11 +102,11 @@ def write_oracle_seeds(inp: StoreRef, gt_path: str, fingerprint: str) -> StoreRe
     discovery's best frames).
     """
     truth = GroundTruth.open(gt_path)
-    seeds = oracle_seeds(truth)
     with writing_step(inp.store, STEP, {"gt_path": str(gt_path)}, fingerprint) as (store, group, extra):
         h, w = store.frame_size
         if truth.instance.shape[1:] != (h, w) or truth.num_frames != store.num_frames:
             raise ScanInputError(gt_path, f"ground truth is {truth.num_frames} frames of {truth.instance.shape[2]}x{truth.instance.shape[1]}, the scan {store.num_frames} of {w}x{h}")
+        seeds = oracle_seeds(truth)
         masks = group.create_array("mask", shape=(len(seeds), h, w), chunks=(max(len(seeds), 1), h, w), dtype="bool", fill_value=False)
         if seeds:
             masks[...] = np.stack([s.mask for s in seeds])
