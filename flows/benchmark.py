@@ -28,6 +28,22 @@ def benchmark_plan(presets: tuple[str, ...] = SEEDED_PRESETS + SINGLE_PRESETS, s
     return [(p, s) for p in presets for s in (seeds if p in SEEDED_PRESETS else seeds[:1])]
 
 
+def parse_plan(presets: str, seeds: str) -> list[tuple[str, int]]:
+    """:func:`benchmark_plan` from the command line's comma-separated ``--presets`` and ``--seeds``; a one-line
+    :class:`ScanInputError` for an unknown preset or a seed that is not an integer."""
+    from pickscan_tasks.synth.config import PRESETS
+
+    names = tuple(p.strip() for p in presets.split(",") if p.strip())
+    unknown = [p for p in names if p not in PRESETS]
+    if unknown:
+        raise ScanInputError("--presets", f"unknown preset(s) {', '.join(unknown)}; choose from {', '.join(PRESETS)}")
+    try:
+        numbers = tuple(int(s) for s in seeds.split(",") if s.strip())
+    except ValueError:
+        raise ScanInputError("--seeds", f"{seeds!r}: expected comma-separated integers") from None
+    return benchmark_plan(names, numbers)
+
+
 def scan_name(preset: str, seed: int) -> str:
     """Folder name of a benchmark scan, ``<preset>-s<seed>`` (as in the developer benchmark folders)."""
     return f"{preset}-s{seed}"

@@ -199,23 +199,14 @@ def benchmark(
 ) -> None:
     """Generate the developer benchmark (synthetic scans with ground truth) and evaluate it."""
     cfg = _load(config, set_)
-    from flows.benchmark import benchmark_plan
     from flows.benchmark import benchmark as benchmark_flow
+    from flows.benchmark import parse_plan
     from flows.evaluate import parse_methods
     from flows.process_scan import STAGES
-    from pickscan_tasks.synth.config import PRESETS
     from storage.errors import ScanInputError
 
     try:
-        names = tuple(p.strip() for p in presets.split(",") if p.strip())
-        unknown = [p for p in names if p not in PRESETS]
-        if unknown:
-            raise ScanInputError("--presets", f"unknown preset(s) {', '.join(unknown)}; choose from {', '.join(PRESETS)}")
-        try:
-            seed_list = tuple(int(s) for s in seeds.split(",") if s.strip())
-        except ValueError:
-            raise ScanInputError("--seeds", f"{seeds!r}: expected comma-separated integers") from None
-        plan = benchmark_plan(names, seed_list)
+        plan = parse_plan(presets, seeds)
         chosen = parse_methods(methods)
     except ScanInputError as exc:
         _fail(str(exc))

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import zarr
 
-from flows.benchmark import benchmark_plan, generate_scan
+from flows.benchmark import benchmark_plan, generate_scan, parse_plan
 from flows.evaluate import evaluate, method_config
 from pickscan_tasks.config import PickScanConfig
 from storage.errors import ScanInputError
@@ -162,6 +162,11 @@ def test_benchmark_plan():
     plan = benchmark_plan()
     assert len(plan) == 12 and plan[:3] == [("paper-1", 0), ("paper-1", 1), ("paper-1", 2)] and plan[-3:] == [("lego-grid", 0), ("clutter", 0), ("twice", 0)]
     assert benchmark_plan(("tiny", "paper-2"), (4, 5)) == [("tiny", 4), ("paper-2", 4), ("paper-2", 5)]
+    assert parse_plan(" tiny, paper-2", "4,5") == benchmark_plan(("tiny", "paper-2"), (4, 5))
+    with pytest.raises(ScanInputError, match="--seeds: 'a': expected comma-separated integers"):
+        parse_plan("tiny", "a")
+    with pytest.raises(ScanInputError, match="--presets: unknown preset"):
+        parse_plan("tiny,nope", "0")
 
 
 def test_small_benchmark_generates_then_reuses(prefect_server, tmp_path):
