@@ -113,17 +113,28 @@ def ingest(
 @app.command()
 def run(
     scan: Annotated[Path, typer.Argument(help="A .r3d file, a folder of a supported layout, or an existing scan store.")],
-    out: Annotated[Path, typer.Option("--out", "-o", help="Run folder: scan.zarr, params.yaml, timings.json, discovery.json.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Run folder: scan.zarr, params.yaml, timings.json, discovery.json, objects.json.")],
     config: ConfigOpt = None,
     set_: SetOpt = [],
-    until: Annotated[str, typer.Option(help="Last stage to run: discovery.")] = "discovery",
+    until: Annotated[str, typer.Option(help="Last stage to run: discovery or tracking.")] = "discovery",
 ) -> None:
-    """Process a capture: discover the handled objects (every step a cached Prefect task)."""
+    """Process a capture: discover the handled objects and track them (every step a cached Prefect task)."""
     cfg = _load(config, set_)
     from flows.process_scan import process_scan
 
-    discovery = _run_guarded(process_scan, scan, out, cfg, until)
-    _print_discovery(out, discovery)
+    result = _run_guarded(process_scan, scan, out, cfg, until)
+    _print_discovery(out, result)
+    if "objects" in result:
+        _print_objects(result["objects"])
+
+
+def _print_objects(objects: list[dict]) -> None:
+    table = Table(title=f"{sum(not o['suppressed'] for o in objects)} object(s) after duplicate suppression")
+    for col in ("id", "interactions", "best frame", "suppressed by"):
+        table.add_column(col, justify="right")
+    for o in objects:
+        table.add_row(str(o["id"]), " ".join(map(str, o["interaction_ids"])), str(o["best_frame"]), "" if o["suppressed_by"] is None else str(o["suppressed_by"]))
+    console.print(table)
 
 
 def _print_discovery(run_dir: Path, discovery: dict) -> None:

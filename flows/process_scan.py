@@ -8,8 +8,9 @@ import shutil
 import time
 from pathlib import Path
 
-from prefect import flow
+from prefect import flow, unmapped
 from prefect.artifacts import create_table_artifact
+from prefect.task_runners import ThreadPoolTaskRunner
 
 from flows.ingest import ingest_flow
 from pickscan_tasks.arm import arm_task
@@ -21,11 +22,14 @@ from pickscan_tasks.interactions import best_frames_task, interactions_task
 from pickscan_tasks.moving import moving_task
 from pickscan_tasks.poses import refine_poses_task
 from pickscan_tasks.static_phase import static_end_task
+from pickscan_tasks.tracking import OBJECTS_GROUP, begin_objects_task, suppress_objects_task, track_object_task
+from storage.capture import default_workers
 from storage.errors import ScanInputError
 from storage.readers import detect_layout
 from storage.store import INPUT_GROUP, ScanStore
 
-STAGES = ("discovery",)
+#: Stages ``--until`` accepts, in order.
+STAGES = ("discovery", "tracking")
 
 
 class _Steps:
@@ -41,14 +45,32 @@ class _Steps:
         started = time.perf_counter()
         state = task.with_options(refresh_cache=not current)(*refs, *params, fingerprint=fingerprint, return_state=True)
         ref = state.result()
+        self._record(group, started, state.is_completed() and state.name == "Cached")
+        return ref
+
+    def objects(self, best_frames: StoreRef, params, rho_m: float) -> StoreRef:
+        """The tracking step, fanned out: the ``objects`` group is begun, every object is tracked by its own
+        (mapped, parallel) task, then duplicates are suppressed and the group completed."""
+        fingerprint = step_fingerprint(OBJECTS_GROUP, best_frames.fingerprint, params, rho_m)
+        current = ScanStore.open(Path(self.store), mode="r").step_is_complete(OBJECTS_GROUP, fingerprint)
+        started = time.perf_counter()
+        fresh = {"refresh_cache": not current}
+        seeds = begin_objects_task.with_options(**fresh)(best_frames, params, fingerprint=fingerprint)
+        futures = track_object_task.with_options(**fresh).map(unmapped(self.store), seeds, unmapped(params), unmapped(rho_m), fingerprint=unmapped(fingerprint))
+        tracked = [f.result() for f in futures]
+        state = suppress_objects_task.with_options(**fresh)(self.store, seeds, tracked, params, fingerprint=fingerprint, return_state=True)
+        ref = state.result()
+        self._record(OBJECTS_GROUP, started, state.is_completed() and state.name == "Cached")
+        return ref
+
+    def _record(self, group: str, started: float, cached: bool) -> None:
         store = ScanStore.open(Path(self.store), mode="r")
         self.timings[group] = {
             "seconds": round(time.perf_counter() - started, 3),
             "compute_s": store.root[group].attrs.get("compute_s"),
-            "cached": state.is_completed() and state.name == "Cached",
+            "cached": cached,
             "frames": store.num_frames,
         }
-        return ref
 
 
 def _input_ref(scan: Path, store_path: Path, config: PickScanConfig) -> StoreRef:
@@ -61,18 +83,19 @@ def _input_ref(scan: Path, store_path: Path, config: PickScanConfig) -> StoreRef
     return StoreRef(store=str(store_path), group=INPUT_GROUP, fingerprint=store.input.attrs["input_fingerprint"])
 
 
-@flow(name="process-scan", flow_run_name="process {scan}")
+@flow(name="process-scan", flow_run_name="process {scan}", task_runner=ThreadPoolTaskRunner(max_workers=default_workers()))
 def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanConfig(), until: str = "discovery") -> dict:
-    """Process one capture into ``run_dir``: ``scan.zarr``, ``params.yaml``, ``timings.json``, ``discovery.json``.
+    """Process one capture into ``run_dir``: ``scan.zarr``, ``params.yaml``, ``timings.json``, ``discovery.json``,
+    and with ``until="tracking"`` also ``objects.json``.
 
     Args:
         scan: a ``.r3d``, a folder of a supported layout, or an existing scan store.
         run_dir: the run's output folder (created).
         config: every parameter; saved resolved as ``params.yaml``.
-        until: the last stage to run (``discovery``).
+        until: the last stage to run (one of :data:`STAGES`).
 
     Returns:
-        The content of ``discovery.json``.
+        The content of ``discovery.json``, plus ``objects`` (the records of ``objects.json``) when tracked.
     """
     if until not in STAGES:
         raise ScanInputError("--until", f"stage {until!r} is not available yet; choose one of {', '.join(STAGES)}")
@@ -92,7 +115,9 @@ def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanCon
     arm = step(arm_task, "arm", (moving, static), c.arm, c.moving.rho_m, c.moving.depth_trunc_m)
     candidates = step(candidates_task, "candidates", (arm, moving), c.candidates, c.moving)
     interactions = step(interactions_task, "interactions", (candidates, static), c.interactions)
-    step(best_frames_task, "best_frames", (interactions, candidates), c.best_frame)
+    best_frames = step(best_frames_task, "best_frames", (interactions, candidates), c.best_frame)
+    if STAGES.index(until) >= STAGES.index("tracking"):
+        step.objects(best_frames, c.tracking, c.moving.rho_m)
 
     store = ScanStore.open(store_path, mode="r")
     discovery = {
@@ -104,6 +129,10 @@ def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanCon
         ],
     }
     (run_dir / "discovery.json").write_text(json.dumps(discovery, indent=2) + "\n")
+    result = dict(discovery)
+    if OBJECTS_GROUP in step.timings:
+        result["objects"] = list(store.root[OBJECTS_GROUP].attrs["objects"])
+        (run_dir / "objects.json").write_text(json.dumps({"objects": result["objects"]}, indent=2) + "\n")
     step.timings["total"] = {"seconds": round(time.perf_counter() - started, 3), "frames": store.num_frames}
     (run_dir / "timings.json").write_text(json.dumps(step.timings, indent=2) + "\n")
     key = re.sub(r"[^a-z0-9-]+", "-", f"discovery-{Path(scan).stem}".lower()).strip("-")
@@ -112,4 +141,10 @@ def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanCon
         table=discovery["interactions"] or [{"id": None, "start": None, "end": None, "best_frame": None, "stable": None}],
         description=f"Interactions found in {scan} (static phase ends at frame {discovery['static_end_frame']}).",
     )
-    return discovery
+    if "objects" in result:
+        create_table_artifact(
+            key=key.replace("discovery-", "objects-", 1),
+            table=[{k: (v if not isinstance(v, list) else " ".join(map(str, v))) for k, v in o.items()} for o in result["objects"]] or [{"id": None}],
+            description=f"Objects tracked in {scan} (suppressed duplicates included, flagged).",
+        )
+    return result

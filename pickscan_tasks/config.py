@@ -202,6 +202,117 @@ class BestFrameParams(Section):
     """Consecutive candidate masks with IoU above this are stable (reference: 0.75)."""
 
 
+class TrackingParams(Section):
+    """Mask tracking of every interaction's object through the whole video (weight-free, geometric)."""
+
+    backend: Literal["geometric"] = "geometric"
+    """``geometric``: depth, camera poses and rigidity (no weights). Learned trackers plug in behind
+    ``pickscan_tasks.tracking.MaskTracker``."""
+
+    model_voxel_m: float = Field(0.004, gt=0)
+    """Voxel of the object's point model (about the depth pixel footprint at 0.8 m on the iPhone's 192x256 depth)."""
+
+    model_min_views: int = Field(2, ge=1)
+    """A voxel joins the model once this many observations fell in it (the seed frame counts for all)."""
+
+    icp_iterations: int = Field(10, ge=1)
+    """Gauss-Newton steps of the frame-to-frame ICP."""
+
+    icp_points: int = Field(600, ge=20)
+    """Visible model points used by ICP per frame (random subset; the speed/accuracy trade-off)."""
+
+    icp_gate_m: float = Field(0.03, gt=0)
+    """ICP pairs farther apart than this are outliers (a held object moves about 1.5 cm per frame at 0.4 m/s, 30 fps)."""
+
+    icp_point_weight: float = Field(0.3, ge=0)
+    """Weight of ICP's point-to-point residual beside the point-to-plane one (which alone slides along flat and
+    cylindrical faces)."""
+
+    min_facing_cos: float = Field(0.2, ge=0, lt=1)
+    """ICP targets must face the camera at more than this cosine (flying pixels at depth edges do not)."""
+
+    icp_target_candidate: bool = True
+    """During the interaction ICP aligns to the frame's candidate mask where it meets the predicted region."""
+
+    min_inliers: int = Field(30, ge=3)
+    """ICP with fewer matched model points than this fails (the frame's pose is unknown)."""
+
+    min_inlier_fraction: float = Field(0.2, ge=0, le=1)
+    """ICP with fewer matched points than this fraction of the visible model points fails."""
+
+    search_margin_px: int = Field(12, ge=0)
+    """Pixels around the rendered silhouette searched for the object (the motion from the prediction)."""
+
+    arm_dilation_px: int = Field(2, ge=0)
+    """The arm mask grows by this many pixels before it is excluded (its fringe of mixed pixels)."""
+
+    centre_frames: int = Field(5, ge=1)
+    """Frames of candidate points that locate the object at its interaction's start (and end)."""
+
+    place_window_s: float = Field(1.0, gt=0)
+    """Seconds before the interaction (and after it) whose points near the object show where it rests."""
+
+    place_guard_s: float = Field(0.3, ge=0)
+    """Those windows stop this long before the interaction starts (and begin this long after it ends): the
+    detected span can start late and end early by a few frames."""
+
+    place_fps: float = Field(10.0, gt=0)
+    """Frames per second sampled in those windows."""
+
+    place_margin_m: float = Field(0.03, ge=0)
+    """A resting place holds points within the model's radius plus this of the object's centre."""
+
+    place_voxel_m: float = Field(0.006, gt=0)
+    """Voxel of a resting place's points (noise of 2-3 mm spreads a surface over neighbouring voxels)."""
+
+    place_min_views: int = Field(4, ge=1)
+    """A resting place's voxel must be seen in this many sampled frames (the moving hand is not)."""
+
+    vanish_margin_m: float = Field(0.02, gt=0)
+    """During the interaction the depth must lie this far behind a point of the place before for it to be seen through."""
+
+    vanish_min_frames: int = Field(2, ge=1)
+    """A point of the place before is the object's when this many sampled interaction frames see through it."""
+
+    place_match_m: float = Field(0.015, gt=0)
+    """The tracked pose at the interaction's start (end) holds before (after) it when the resting place's
+    points lie this close to the model placed there..."""
+
+    place_match_fraction: float = Field(0.5, ge=0, le=1)
+    """...for at least this fraction of them; otherwise the rest pose is unknown (NaN)."""
+
+    grow_dilation_px: int = Field(3, ge=0)
+    """Candidate-mask pixels this close to the silhouette add points to the model during the interaction."""
+
+    grow_adjacency_m: float = Field(0.015, gt=0)
+    """...and within this distance of the model: the surface grows gradually as new sides turn into view."""
+
+    rebuild_every: int = Field(5, ge=1)
+    """Frames between model refreshes while it grows."""
+
+    surface_tolerance_m: float = Field(0.01, gt=0)
+    """A pixel is the object's when its 3D point is this close to the model (depth noise 2 mm + 0.5 %, voxel 4 mm)."""
+
+    region_dilation_px: int = Field(2, ge=0)
+    """Pixels this close to the rendered silhouette may join the mask."""
+
+    presence_fraction: float = Field(0.3, ge=0, le=1)
+    """The object is absent (empty mask) when its surface pixels are fewer than this fraction of surface plus
+    seen-through pixels (depth behind the rendered surface)."""
+
+    min_mask_px: int = Field(15, ge=1)
+    """Masks with fewer surface pixels are empty (a sliver at the image border or behind the hand)."""
+
+    nms_stride: int = Field(10, ge=1)
+    """Containment is measured on every this-many-th frame (reference: 10)."""
+
+    nms_threshold: float = Field(0.6, ge=0, le=1)
+    """Objects whose containment exceeds this are duplicates (reference: 0.6)."""
+
+    nms_min_frames: int = Field(3, ge=1)
+    """Containment needs at least this many sampled frames where both masks are non-empty; otherwise it is unknown."""
+
+
 class PickScanConfig(Section):
     """Every parameter of a run, by stage."""
 
@@ -231,6 +342,9 @@ class PickScanConfig(Section):
 
     best_frame: BestFrameParams = BestFrameParams()
     """Best-frame selection."""
+
+    tracking: TrackingParams = TrackingParams()
+    """Mask tracking and duplicate suppression."""
 
 
 class ConfigError(ValueError):

@@ -1,0 +1,801 @@
+"""Step 10: each interaction's object tracked through the whole video, weight-free, from depth and camera poses.
+
+The object is rigid, the camera poses are known and the object only moves while a hand touches it. So:
+
+* **seed**: the best frame's candidate mask, lifted to world points, defines the object frame (origin at their
+  centroid, axes parallel to the world's, metres: ``poses[best_frame]`` is a pure translation) and the first
+  model (points in that frame, on a voxel grid);
+* **interaction**: from the best frame forwards to the interaction's end and backwards to its start, the
+  object's pose is tracked frame to frame by projective point-to-plane ICP of the model's visible points
+  against the depth (arm pixels excluded), predicted with constant velocity; each frame's candidate mask near
+  the predicted silhouette adds points to the model, so it covers the sides the hand turns into view;
+* **rest**: outside the interaction the pose is held, and re-tracked only while the arm touches the object's
+  silhouette and ICP finds it moved by more than a dead band (the object handled again); the object put down
+  elsewhere thus rests at its new place;
+* **mask**: per frame the final model is rendered at the pose (a z-buffer of its points); a pixel is the
+  object's when its measured 3D point lies on the model's surface (within ``surface_tolerance_m``) near the
+  silhouette and is not arm. Pixels where the depth lies behind the rendered surface are evidence that the
+  object is not there; when they outweigh the surface pixels the mask is empty (the object was taken away,
+  or the pose is lost), as it is when the silhouette leaves the image. A hand in front gives a partial mask.
+
+Pure functions and small classes on numpy arrays; the store is read through :class:`VideoSource`.
+Conventions: metres; OpenCV camera axes; poses are 4x4, camera-to-world for the camera and
+object-to-world for the object; pixel (u, v) = (column, row).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+from prefect import task
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef
+from pickscan_tasks.config import TrackingParams
+from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
+from storage.geometry import invert_rigid, unit_rays
+from storage.store import ScanStore
+
+__all__ = [
+    "GeometricTracker",
+    "MaskTracker",
+    "ObjectModel",
+    "TrackSeed",
+    "VideoSource",
+    "image_normals",
+    "icp_to_segment",
+    "render_depth",
+]
+
+#: Huber threshold of the ICP point-to-plane residual, metres (about twice the depth noise at arm's length).
+HUBER_M = 0.005
+
+
+@dataclass(frozen=True)
+class TrackSeed:
+    """Where an object is known: its interaction and best frame (capture indices, inclusive)."""
+
+    id: int
+    start: int
+    end: int
+    best_frame: int
+
+
+@dataclass
+class Frame:
+    """One frame's inputs: (h,w) float32 depth (NaN = none), (h,w) bool arm and candidate masks, (h,w) float16
+    distance to the initial cloud (metres, NaN = no point), (4,4) camera-to-world."""
+
+    depth: np.ndarray
+    arm: np.ndarray
+    candidate: np.ndarray
+    distance: np.ndarray
+    camera: np.ndarray
+
+
+class VideoSource:
+    """Frame access to a scan store's depth, arm and candidate masks, distances to the initial cloud and
+    refined camera poses, one cached chunk per array (tracking walks frames in order, forwards or backwards)."""
+
+    def __init__(self, store: ScanStore) -> None:
+        self.K = store.K
+        self.num_frames = store.num_frames
+        self.h, self.w = store.frame_size
+        self.chunk = store.chunk_frames
+        self.cameras = np.asarray(store.root["poses"]["refined"][...])
+        self.fps = store.fps
+        self._arrays = {"depth": store.input["depth"], "arm": store.root["arm"]["mask"], "candidate": store.root["candidates"]["mask"], "distance": store.root["moving"]["distance"]}
+        self._cache: dict[str, tuple[int, np.ndarray]] = {}
+
+    def _get(self, name: str, t: int) -> np.ndarray:
+        c = t // self.chunk
+        hit = self._cache.get(name)
+        if hit is None or hit[0] != c:
+            hit = (c, np.asarray(self._arrays[name][c * self.chunk : (c + 1) * self.chunk]))
+            self._cache[name] = hit
+        return hit[1][t - c * self.chunk]
+
+    def frame(self, t: int) -> Frame:
+        return Frame(self._get("depth", t), self._get("arm", t), self._get("candidate", t), self._get("distance", t), self.cameras[t])
+
+
+class MaskTracker(Protocol):
+    """A tracker: from one seed, every frame's mask of the object (written chunk by chunk) and its poses.
+
+    A learned video-object tracker (XMem, Cutie, SAM 2 with user-supplied weights) fits this interface with
+    NaN poses; the geometric tracker below also returns object-to-world poses.
+    """
+
+    def track(self, video: VideoSource, seed: TrackSeed, write_masks: Callable[[int, np.ndarray], None]) -> np.ndarray:
+        """Track ``seed`` through ``video``; call ``write_masks(start, masks)`` with (n,h,w) bool masks of frames
+        ``start .. start+n-1`` for chunk-aligned, consecutive ranges covering the video; return (T,4,4)
+        object-to-world poses, NaN where unknown."""
+        ...
+
+
+# ---------------------------------------------------------------------------------------------- geometry
+
+
+def camera_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(h,w) metres -> (h,w,3) float32 camera-frame points, NaN where depth is NaN."""
+    h, w = depth.shape
+    return (unit_rays(K, h, w) * depth.reshape(-1, 1).astype(np.float32)).reshape(h, w, 3)
+
+
+def image_normals(points: np.ndarray) -> np.ndarray:
+    """Unit normals of an organised (h,w,3) point image from central differences, facing the camera.
+
+    Returns:
+        (h,w,3) float32; NaN at the border, next to missing points and where the differences are degenerate.
+    """
+    n = np.full(points.shape, np.nan, np.float32)
+    dx = points[1:-1, 2:] - points[1:-1, :-2]
+    dy = points[2:, 1:-1] - points[:-2, 1:-1]
+    c = np.cross(dx, dy)
+    norm = np.linalg.norm(c, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = c / norm
+    flip = (c * points[1:-1, 1:-1]).sum(axis=-1) > 0  # a surface facing the camera has n . p < 0
+    c[flip] *= -1
+    n[1:-1, 1:-1] = c
+    return n
+
+
+def project(points_cam: np.ndarray, K: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest pixels of camera-frame points.
+
+    Returns:
+        ``(u, v, ok)``: (N,) int64 column and row (0 where not ``ok``) and (N,) bool: in front of the camera
+        (z > 1 cm) and inside the image.
+    """
+    z = points_cam[:, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = np.rint(K[0, 0] * points_cam[:, 0] / z + K[0, 2])
+        v = np.rint(K[1, 1] * points_cam[:, 1] / z + K[1, 2])
+    ok = (z > 0.01) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    return np.where(ok, u, 0).astype(np.int64), np.where(ok, v, 0).astype(np.int64), ok
+
+
+def render_depth(points_cam: np.ndarray, K: np.ndarray, h: int, w: int, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Z-buffer of a point model: per pixel the depth of the nearest point, splatted so that points
+    ``spacing_m`` apart leave no holes.
+
+    Args:
+        points_cam: (N,3) model points in the camera frame.
+        K: (3,3) intrinsics.
+        h, w: image size.
+        spacing_m: spacing of the model's points (its voxel size).
+
+    Returns:
+        ``(depth, raw)``: (h,w) float32 splatted depth and the unsplatted one (one pixel per point), inf where
+        nothing renders.
+    """
+    u, v, ok = project(points_cam, K, h, w)
+    raw = np.full(h * w, np.inf, np.float32)
+    if not ok.any():
+        return raw.reshape(h, w), raw.reshape(h, w)
+    z = points_cam[ok, 2].astype(np.float32)
+    np.minimum.at(raw, v[ok] * w + u[ok], z)
+    raw = raw.reshape(h, w)
+    radius = int(np.ceil(0.5 * K[0, 0] * spacing_m / max(float(np.median(z)), 0.05)))
+    size = 2 * max(radius, 1) + 1
+    splat = cv2.erode(raw, np.ones((size, size), np.uint8))  # erosion = min filter: the nearest point wins
+    splat[splat > 1e30] = np.inf  # OpenCV pads with FLT_MAX, not inf
+    return splat, raw
+
+
+def _se3(x: np.ndarray) -> np.ndarray:
+    d = np.eye(4)
+    d[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
+    d[:3, 3] = x[3:]
+    return d
+
+
+@dataclass(frozen=True)
+class IcpResult:
+    """Result of :func:`icp_to_segment`: the object-to-camera pose, the number of model points with a
+    correspondence at the end, and the number of visible model points tried."""
+
+    pose: np.ndarray
+    inliers: int
+    visible: int
+
+
+def visible_points(model: np.ndarray, model_normals: np.ndarray, obj_to_cam: np.ndarray, K: np.ndarray, h: int, w: int, tolerance_m: float) -> np.ndarray:
+    """Indices of the model points seen at ``obj_to_cam``: inside the image, facing the camera and not behind
+    the model's own nearer surface (z within ``tolerance_m`` of the z-buffer at their pixel)."""
+    cam = model @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3]
+    u, v, ok = project(cam, K, h, w)
+    facing = ((model_normals @ obj_to_cam[:3, :3].T) * cam).sum(axis=1) < 0
+    zbuf = np.full(h * w, np.inf)
+    np.minimum.at(zbuf, (v * w + u)[ok], cam[ok, 2])
+    front = cam[:, 2] <= zbuf[v * w + u] + tolerance_m
+    return np.flatnonzero(ok & facing & front)
+
+
+def icp_to_segment(
+    model: np.ndarray,
+    init: np.ndarray,
+    target: np.ndarray,
+    target_normals: np.ndarray,
+    iterations: int,
+    gate_m: float,
+    point_weight: float,
+) -> IcpResult:
+    """Align model points to the measured points of the object's segment by ICP with nearest-neighbour pairs.
+
+    Each step pairs every model point with its nearest target point (pairs farther than ``gate_m`` dropped)
+    and takes a Gauss-Newton step on the point-to-plane residual ``(x - y) . n_y`` (Huber-weighted) plus
+    ``point_weight`` times the point-to-point residual ``x - y``: point-to-plane alone slides along a
+    cylinder's axis or a box's face, the point term ties the segment's extent to the model's.
+
+    Args:
+        model: (N,3) visible model points, object frame.
+        init: (4,4) initial object-to-camera pose.
+        target: (M,3) measured camera-frame points of the segment.
+        target_normals: (M,3) their unit normals (NaN rows allowed: point term only).
+        iterations: Gauss-Newton steps.
+        gate_m: correspondence distance, metres.
+        point_weight: weight of the point-to-point residual relative to the point-to-plane one.
+
+    Returns:
+        :class:`IcpResult` with the refined object-to-camera pose.
+    """
+    T = init.copy()
+    if len(model) < 3 or len(target) < 3:
+        return IcpResult(pose=T, inliers=0, visible=len(model))
+    tree = cKDTree(target, balanced_tree=False, compact_nodes=False)
+    normals = np.nan_to_num(target_normals.astype(np.float64))
+    inliers = 0
+    sw = np.sqrt(point_weight)
+    for _ in range(iterations):
+        x = model @ T[:3, :3].T + T[:3, 3]
+        d, idx = tree.query(x, distance_upper_bound=gate_m)
+        ok = np.isfinite(d)
+        inliers = int(ok.sum())
+        if inliers < 10:
+            break
+        x, y, n = x[ok], target[idx[ok]].astype(np.float64), normals[idx[ok]]
+        r = ((x - y) * n).sum(axis=1)
+        wgt = np.where(np.abs(r) <= HUBER_M, 1.0, HUBER_M / np.maximum(np.abs(r), 1e-12))
+        J = np.concatenate([np.cross(x, n), n], axis=1)
+        A = (J * wgt[:, None]).T @ J
+        b = -(J * wgt[:, None]).T @ r
+        # point-to-point rows: d(x + w x x + t)/d(w, t) = [-[x]_x, I]; summed in closed form over the pairs
+        e = x - y
+        xx = x.T @ x
+        A_ww = np.trace(xx) * np.eye(3) - xx  # sum of [x]_x^T [x]_x
+        s = x.sum(axis=0)
+        skew_sum = np.array([[0, -s[2], s[1]], [s[2], 0, -s[0]], [-s[1], s[0], 0]])
+        A_pp = np.block([[A_ww, skew_sum], [skew_sum.T, len(x) * np.eye(3)]])
+        b_pp = -np.concatenate([np.cross(x, e).sum(axis=0), e.sum(axis=0)])
+        A = A + point_weight * A_pp
+        b = b + point_weight * b_pp
+        try:
+            step = np.linalg.solve(A + 1e-6 * np.eye(6), b)
+        except np.linalg.LinAlgError:
+            break
+        T = _se3(step) @ T
+        if np.linalg.norm(step[:3]) < 1e-4 and np.linalg.norm(step[3:]) < 1e-4:
+            break
+    return IcpResult(pose=T, inliers=inliers, visible=len(model))
+
+
+# ---------------------------------------------------------------------------------------------- the model
+
+
+class ObjectModel:
+    """An object's surface as voxel-centre points in its own frame, grown frame by frame.
+
+    Each voxel keeps the number of observations that fell in it and the sum of their normals (each oriented
+    towards the camera that saw it, so the mean normal points out of the surface even for a mug's inside). A
+    voxel is part of the model once ``min_views`` observations fell in it (the seed counts for that many), so
+    isolated noise and flying pixels stay out.
+    """
+
+    def __init__(self, voxel_m: float, min_views: int) -> None:
+        self.voxel = float(voxel_m)
+        self.min_views = int(min_views)
+        self._keys = np.zeros((0, 3), np.int64)
+        self._counts = np.zeros(0, np.int64)
+        self._normal_sums = np.zeros((0, 3), np.float64)
+        self.points = np.zeros((0, 3), np.float64)
+        self.normals = np.zeros((0, 3), np.float64)
+        self.tree: cKDTree | None = None
+
+    def add(self, points: np.ndarray, normals: np.ndarray, weight: int = 1) -> None:
+        """Add (N,3) object-frame points with (N,3) unit normals (rows with NaN ignored), each counting
+        ``weight`` observations."""
+        ok = np.isfinite(points).all(axis=1) & np.isfinite(normals).all(axis=1)
+        if not ok.any():
+            return
+        keys = np.concatenate([self._keys, np.floor(points[ok] / self.voxel).astype(np.int64)])
+        counts = np.concatenate([self._counts, np.full(int(ok.sum()), weight, np.int64)])
+        sums = np.concatenate([self._normal_sums, normals[ok] * weight])
+        self._keys, inverse = np.unique(keys, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        self._counts = np.bincount(inverse, weights=counts, minlength=len(self._keys)).astype(np.int64)
+        self._normal_sums = np.stack([np.bincount(inverse, weights=sums[:, k], minlength=len(self._keys)) for k in range(3)], axis=1)
+
+    def rebuild(self) -> None:
+        """Refresh ``points``, ``normals`` and ``tree`` from the voxels seen often enough."""
+        keep = self._counts >= self.min_views
+        self.points = (self._keys[keep] + 0.5) * self.voxel
+        n = self._normal_sums[keep]
+        self.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        self.tree = cKDTree(self.points) if len(self.points) else None
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+# ---------------------------------------------------------------------------------------------- the tracker
+
+
+def _translation(t: np.ndarray) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, 3] = t
+    return m
+
+
+def _motion(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """(translation metres, rotation degrees) of the rigid motion between poses ``a`` and ``b``."""
+    d = invert_rigid(a) @ b
+    return float(np.linalg.norm(d[:3, 3])), float(np.degrees(np.linalg.norm(Rotation.from_matrix(d[:3, :3]).as_rotvec())))
+
+
+def _bbox(mask: np.ndarray, margin: int) -> tuple[slice, slice] | None:
+    rows = np.flatnonzero(mask.any(axis=1))
+    if not rows.size:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    h, w = mask.shape
+    return slice(max(0, rows[0] - margin), min(h, rows[-1] + margin + 1)), slice(max(0, cols[0] - margin), min(w, cols[-1] + margin + 1))
+
+
+def _crop_K(K: np.ndarray, box: tuple[slice, slice]) -> np.ndarray:
+    k = K.copy()
+    k[0, 2] -= box[1].start
+    k[1, 2] -= box[0].start
+    return k
+
+
+def _facing(points: np.ndarray, normals: np.ndarray, min_cos: float) -> np.ndarray:
+    """(h,w) bool: pixels whose surface faces the camera at more than ``min_cos`` (flying pixels at depth
+    edges and grazing surfaces are not)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = -(points * normals).sum(axis=-1) / np.linalg.norm(points, axis=-1)
+    return cos > min_cos
+
+
+def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
+    if px <= 0:
+        return mask
+    return cv2.dilate(mask.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)).astype(bool)
+
+
+@dataclass
+class _View:
+    """The model rendered in one frame, cropped to the silhouette's neighbourhood."""
+
+    box: tuple[slice, slice]
+    K: np.ndarray  # intrinsics of the crop
+    rendered: np.ndarray  # (hc,wc) float32 rendered depth, inf outside the silhouette
+    points: np.ndarray  # (hc,wc,3) measured camera-frame points
+    arm: np.ndarray  # (hc,wc) bool, dilated
+    candidate: np.ndarray  # (hc,wc) bool
+    moved: np.ndarray  # (hc,wc) bool: the point is off the initial scene (distance >= rho)
+
+
+@dataclass
+class GeometricTracker:
+    """The default, weight-free tracker (see the module docstring); implements :class:`MaskTracker`.
+
+    Attributes:
+        params: the tracking section of the configuration.
+        rho_m: distance to the initial cloud from which a point is off the scene (``moving.rho_m``).
+        stats: filled by :meth:`track`: frames, seconds, ICP frames, model points, mask frames.
+    """
+
+    params: TrackingParams
+    rho_m: float
+    stats: dict = field(default_factory=dict)
+
+    # ---------------------------------------------------------------- per-frame pieces
+    def _view(self, video: VideoSource, frame: Frame, model: ObjectModel, pose: np.ndarray) -> _View | None:
+        p = self.params
+        obj_to_cam = invert_rigid(frame.camera) @ pose
+        cam = model.points @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3]
+        rendered, _ = render_depth(cam, video.K, video.h, video.w, model.voxel)
+        box = _bbox(np.isfinite(rendered), p.search_margin_px)
+        if box is None:
+            return None
+        K = _crop_K(video.K, box)
+        return _View(
+            box=box,
+            K=K,
+            rendered=rendered[box],
+            points=camera_points(frame.depth[box], K),
+            arm=_dilate(frame.arm[box], p.arm_dilation_px),
+            candidate=frame.candidate[box],
+            moved=np.asarray(frame.distance[box], np.float32) >= self.rho_m,
+        )
+
+    def _fit(self, video: VideoSource, frame: Frame, model: ObjectModel, pose: np.ndarray) -> np.ndarray | None:
+        """ICP of the model's visible points at ``pose`` (object-to-world) against the frame's off-scene, non-arm
+        points near the silhouette; the new pose, or None if it fails. Off-scene: an object still where the
+        initial cloud saw it has not moved, and the table under an object must not hold it."""
+        p = self.params
+        view = self._view(video, frame, model, pose)
+        if view is None:
+            return None
+        obj_to_cam = invert_rigid(frame.camera) @ pose
+        hc, wc = view.rendered.shape
+        seen = visible_points(model.points, model.normals, obj_to_cam, view.K, hc, wc, p.surface_tolerance_m)
+        if len(seen) > p.icp_points:
+            seen = seen[:: int(np.ceil(len(seen) / p.icp_points))]
+        normals = image_normals(view.points)
+        sel = _dilate(np.isfinite(view.rendered), p.search_margin_px) & ~view.arm & view.moved & np.isfinite(view.points[..., 2])
+        sel &= _facing(view.points, normals, p.min_facing_cos)
+        if p.icp_target_candidate and (view.candidate & sel).sum() >= p.min_inliers:
+            sel &= view.candidate
+        idx = np.flatnonzero(sel)
+        target = view.points.reshape(-1, 3)[idx]
+        res = icp_to_segment(model.points[seen], obj_to_cam, target, normals.reshape(-1, 3)[idx], p.icp_iterations, p.icp_gate_m, p.icp_point_weight)
+        self.stats["icp_frames"] = self.stats.get("icp_frames", 0) + 1
+        if res.inliers < max(p.min_inliers, p.min_inlier_fraction * res.visible):
+            return None
+        return frame.camera @ res.pose
+
+    def _surface(self, view: _View, model: ObjectModel, obj_to_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Crop pixels whose measured point lies on the model's surface near its silhouette (not arm), and those
+        whose depth lies behind the rendered surface (evidence that the object is not there)."""
+        p = self.params
+        sil = np.isfinite(view.rendered)
+        z = view.points[..., 2]
+        valid = np.isfinite(z)
+        region = _dilate(sil, p.region_dilation_px) & ~view.arm & valid
+        near = np.zeros_like(region)
+        idx = np.flatnonzero(region)
+        if idx.size and model.tree is not None:
+            pts = view.points.reshape(-1, 3)[idx].astype(np.float64)
+            obj = (pts - obj_to_cam[:3, 3]) @ obj_to_cam[:3, :3]  # camera -> object frame
+            d, _ = model.tree.query(obj, distance_upper_bound=p.surface_tolerance_m)
+            near.reshape(-1)[idx] = np.isfinite(d)
+        with np.errstate(invalid="ignore"):
+            behind = sil & valid & ~near & (z > view.rendered + p.surface_tolerance_m)
+        return near, behind
+
+    def _grow(self, view: _View, model: ObjectModel, obj_to_cam: np.ndarray) -> None:
+        """Add the frame's candidate-mask points near the silhouette to the model, those within
+        ``grow_adjacency_m`` of it: the surface grows as the hand turns new sides into view, but a wrong
+        candidate (another object, an unsegmented hand) cannot jump in."""
+        p = self.params
+        sel = view.candidate & ~view.arm & _dilate(np.isfinite(view.rendered), p.grow_dilation_px)
+        idx = np.flatnonzero(sel)
+        if not idx.size or model.tree is None:
+            return
+        normals = image_normals(view.points).reshape(-1, 3)[idx].astype(np.float64)
+        pts = view.points.reshape(-1, 3)[idx].astype(np.float64)
+        R, t = obj_to_cam[:3, :3], obj_to_cam[:3, 3]
+        obj, obj_n = (pts - t) @ R, normals @ R
+        ok = np.isfinite(obj).all(axis=1)
+        d = np.full(len(obj), np.inf)
+        d[ok], _ = model.tree.query(obj[ok], distance_upper_bound=p.grow_adjacency_m)
+        close = np.isfinite(d)
+        model.add(obj[close], obj_n[close])
+
+    # ---------------------------------------------------------------- passes
+    def _seed(self, video: VideoSource, seed: TrackSeed) -> tuple[ObjectModel, np.ndarray | None]:
+        """Model and origin (world centroid of the best frame's candidate points; None without any)."""
+        p = self.params
+        frame = video.frame(seed.best_frame)
+        pts = camera_points(frame.depth, video.K)
+        normals = image_normals(pts)
+        sel = frame.candidate & np.isfinite(pts[..., 2])
+        model = ObjectModel(p.model_voxel_m, p.model_min_views)
+        if sel.sum() < 3:
+            return model, None
+        R, t = frame.camera[:3, :3], frame.camera[:3, 3]
+        world = pts[sel].astype(np.float64) @ R.T + t
+        origin = world.mean(axis=0)
+        obj = world - origin
+        # flying pixels at the mask's edge stay out of the model (they still count for the centroid: the convention)
+        core = cv2.erode(frame.candidate.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)[sel]
+        model.add(obj[core], normals[sel][core].astype(np.float64) @ R.T, weight=p.model_min_views)
+        model.rebuild()
+        return model, origin
+
+    def _reacquire(self, video: VideoSource, frame: Frame, model: ObjectModel, last: np.ndarray) -> np.ndarray | None:
+        """After a failed fit inside the interaction: ICP from the last pose moved so that the model's visible
+        points' centroid lands on the centroid of the frame's candidate points (the hand moved the object on)."""
+        p = self.params
+        sel = frame.candidate & ~frame.arm & np.isfinite(frame.depth)
+        if sel.sum() < p.min_inliers:
+            return None
+        target = camera_points(frame.depth, video.K)[sel].astype(np.float64).mean(axis=0)
+        obj_to_cam = invert_rigid(frame.camera) @ last
+        seen = visible_points(model.points, model.normals, obj_to_cam, video.K, video.h, video.w, p.surface_tolerance_m)
+        if not len(seen):
+            return None
+        shift = target - (model.points[seen] @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3]).mean(axis=0)
+        moved = invert_rigid(frame.camera) @ last
+        moved[:3, 3] += shift
+        self.stats["reacquired"] = self.stats.get("reacquired", 0) + 1
+        return self._fit(video, frame, model, frame.camera @ moved)
+
+    def _follow(self, video: VideoSource, model: ObjectModel, frames: range, poses: np.ndarray, start: np.ndarray) -> None:
+        """Track through ``frames`` (the interaction, in either direction) from pose ``start``, growing the model."""
+        p = self.params
+        prev, before = start, None
+        for i, t in enumerate(frames):
+            frame = video.frame(t)
+            predicted = prev if before is None else prev @ invert_rigid(before) @ prev  # constant velocity, world frame
+            pose = self._fit(video, frame, model, predicted)
+            if pose is None:
+                pose = self._reacquire(video, frame, model, prev)
+            if pose is None:
+                before = None
+                continue
+            poses[t] = pose
+            before, prev = prev, pose
+            view = self._view(video, frame, model, pose)
+            if view is not None:
+                self._grow(view, model, invert_rigid(frame.camera) @ pose)
+            if (i + 1) % p.rebuild_every == 0:
+                model.rebuild()
+        model.rebuild()
+
+    def _candidate_centre(self, video: VideoSource, frames: range) -> np.ndarray | None:
+        """World centroid of the candidate points of the first frames of ``frames`` that have any."""
+        found = []
+        for t in frames:
+            f = video.frame(t)
+            sel = f.candidate & ~f.arm & np.isfinite(f.depth)
+            if sel.sum() >= self.params.min_mask_px:
+                found.append(camera_points(f.depth, video.K)[sel].astype(np.float64) @ f.camera[:3, :3].T + f.camera[:3, 3])
+                if len(found) == self.params.centre_frames:
+                    break
+        return np.concatenate(found).mean(axis=0) if found else None
+
+    def _place(self, video: VideoSource, frames: range, centre: np.ndarray, radius: float, off_scene: bool) -> ObjectModel:
+        """World points seen in ``frames`` (not arm) within ``radius`` of ``centre``, on voxels seen in at least
+        ``place_min_views`` frames; with ``off_scene`` only points off the initial scene."""
+        p = self.params
+        place = ObjectModel(p.place_voxel_m, p.place_min_views)
+        for t in frames:
+            f = video.frame(t)
+            pts = camera_points(f.depth, video.K)
+            sel = ~_dilate(f.arm, p.arm_dilation_px) & np.isfinite(pts[..., 2]) & _facing(pts, image_normals(pts), p.min_facing_cos)
+            if off_scene:
+                sel &= np.asarray(f.distance, np.float32) >= self.rho_m
+            R, t_ = f.camera[:3, :3], f.camera[:3, 3]
+            world = pts[sel].astype(np.float64) @ R.T + t_
+            normals = image_normals(pts)[sel].astype(np.float64) @ R.T
+            close = np.linalg.norm(world - centre, axis=1) <= radius
+            place.add(world[close], normals[close])
+        place.rebuild()
+        return place
+
+    def _vanished(self, video: VideoSource, place: ObjectModel, frames: range) -> ObjectModel:
+        """The points of ``place`` that ``frames`` see through (depth behind them) at least as often as on them:
+        where the object stood before the hand took it away."""
+        p = self.params
+        through = np.zeros(len(place), np.int64)
+        on = np.zeros(len(place), np.int64)
+        for t in frames:
+            f = video.frame(t)
+            w2c = invert_rigid(f.camera)
+            cam = place.points @ w2c[:3, :3].T + w2c[:3, 3]
+            u, v, ok = project(cam, video.K, video.h, video.w)
+            ok &= ~f.arm[v, u]
+            d = f.depth[v, u].astype(np.float64)
+            with np.errstate(invalid="ignore"):
+                through += ok & (d > cam[:, 2] + p.vanish_margin_m)
+                on += ok & (np.abs(d - cam[:, 2]) <= p.surface_tolerance_m)
+        keep = (through >= p.vanish_min_frames) & (through >= on)
+        gone = ObjectModel(place.voxel, 1)
+        gone.add(place.points[keep], place.normals[keep])
+        gone.rebuild()
+        return gone
+
+    def _mask(self, video: VideoSource, frame: Frame, model: ObjectModel, pose: np.ndarray) -> tuple[np.ndarray | None, bool]:
+        """The mask of ``model`` at ``pose`` in ``frame`` (None when it is empty) and whether the depth sees
+        through where it should be (the object is not there)."""
+        p = self.params
+        view = self._view(video, frame, model, pose)
+        if view is None:
+            return None, False
+        near, behind = self._surface(view, model, invert_rigid(frame.camera) @ pose)
+        n_near, n_behind = int(near.sum()), int(behind.sum())
+        if n_near < p.min_mask_px or n_near < p.presence_fraction * (n_near + n_behind):
+            return None, n_behind >= p.min_mask_px
+        holes = np.isfinite(view.rendered) & ~np.isfinite(view.points[..., 2]) & ~view.arm
+        out = np.zeros((video.h, video.w), bool)
+        out[view.box] = near | holes
+        return out, False
+
+    def track(self, video: VideoSource, seed: TrackSeed, write_masks: Callable[[int, np.ndarray], None]) -> np.ndarray:
+        started = time.perf_counter()
+        p = self.params
+        T = video.num_frames
+        poses = np.full((T, 4, 4), np.nan)
+        identity = np.eye(4)
+        model, origin = self._seed(video, seed)
+        before = after = None
+        if origin is not None and len(model):
+            b = seed.best_frame
+            poses[b] = _translation(origin)
+            self._follow(video, model, range(b + 1, seed.end + 1), poses, poses[b])
+            self._follow(video, model, range(b - 1, seed.start - 1, -1), poses, poses[b])
+            radius = float(np.linalg.norm(model.points, axis=1).max()) + p.place_margin_m
+            window = max(1, int(round(p.place_window_s * video.fps)))
+            guard = int(round(p.place_guard_s * video.fps))
+            stride = max(1, int(round(video.fps / p.place_fps)))
+            centre = self._candidate_centre(video, range(seed.start, seed.end + 1))
+            if centre is not None:
+                lo = max(0, seed.start - guard - window)
+                seen = self._place(video, range(lo, max(lo, seed.start - guard), stride), centre, radius, off_scene=False)
+                before = self._vanished(video, seen, range(seed.start + guard, seed.end + 1, stride)) if len(seen) else None
+            centre = self._candidate_centre(video, range(seed.end, seed.start - 1, -1))
+            if centre is not None and seed.end + guard < T:
+                after = self._place(video, range(seed.end + guard, min(T, seed.end + guard + window), stride), centre, radius, off_scene=True)
+        masked = 0
+        for a in range(0, T, video.chunk):
+            z = min(T, a + video.chunk)
+            out = np.zeros((z - a, video.h, video.w), bool)
+            for t in range(a, z):
+                frame = video.frame(t)
+                if seed.start <= t <= seed.end:
+                    mask, gone = (self._mask(video, frame, model, poses[t]) if np.isfinite(poses[t, 0, 0]) else (None, False))
+                    if gone:
+                        poses[t] = np.nan
+                else:
+                    place = before if t < seed.start else after
+                    mask = self._mask(video, frame, place, identity)[0] if place is not None and len(place) else None
+                if mask is not None:
+                    out[t - a] = mask
+                    masked += 1
+            write_masks(a, out)
+        self._rest_poses(model, poses, seed, before, after)
+        seconds = time.perf_counter() - started
+        self.stats.update(frames=T, seconds=round(seconds, 3), frames_per_s=round(T / max(seconds, 1e-9), 1), model_points=len(model), mask_frames=masked,
+                          before_points=len(before) if before is not None else 0, after_points=len(after) if after is not None else 0)
+        return poses
+
+    def _rest_poses(self, model: ObjectModel, poses: np.ndarray, seed: TrackSeed, before: ObjectModel | None, after: ObjectModel | None) -> None:
+        """Poses outside the interaction: the first (last) tracked pose, held, where the model placed there
+        covers the place the object was found at before (after) the interaction; unknown otherwise."""
+        known = np.flatnonzero(np.isfinite(poses[seed.start : seed.end + 1, 0, 0])) + seed.start
+        if not known.size:
+            return
+        for pose, place, frames in ((poses[known[0]], before, slice(0, seed.start)), (poses[known[-1]], after, slice(seed.end + 1, None))):
+            if place is None or not len(place) or model.tree is None:
+                continue
+            obj = (place.points - pose[:3, 3]) @ pose[:3, :3]  # world -> object frame
+            d, _ = model.tree.query(obj, distance_upper_bound=self.params.place_match_m)
+            if np.isfinite(d).mean() >= self.params.place_match_fraction:
+                poses[frames] = pose
+
+
+# ---------------------------------------------------------------------------------------------- the step
+#
+# The step fans out: one task creates the (incomplete) ``objects`` group and every object's arrays, one task
+# per object tracks it and writes only its own arrays (so every chunk keeps one writer), and a last task
+# suppresses duplicates and completes the group. ``writing_step`` spans a single task, so the three share
+# ``begin_step``/``mark_complete`` by hand, with the same guarantee: the group is complete only at the end.
+
+OBJECTS_GROUP = "objects"
+
+
+def make_tracker(params: TrackingParams, rho_m: float) -> MaskTracker:
+    """The tracker of ``params.backend``; ``rho_m`` is the moving threshold (``moving.rho_m``)."""
+    if params.backend == "geometric":
+        return GeometricTracker(params, rho_m)
+    raise ValueError(f"unknown tracking backend {params.backend!r}")
+
+
+@task(name="objects-begin", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
+def begin_objects_task(best_frames_ref: StoreRef, params: TrackingParams, fingerprint: str) -> list[dict]:
+    """Create the incomplete ``objects`` group with ``<id>/mask`` and ``<id>/poses`` for every interaction;
+    return the seeds ``{id, start, end, best_frame}`` (object id = interaction id)."""
+    store = ScanStore.open(Path(best_frames_ref.store))
+    group = store.begin_step(OBJECTS_GROUP, params=params.model_dump(mode="json"), input_fingerprint=fingerprint)
+    seeds = [{k: int(i[k]) for k in ("id", "start", "end", "best_frame")} for i in store.root["best_frames"].attrs["interactions"]]
+    T = store.num_frames
+    for s in seeds:
+        g = group.create_group(str(s["id"]))
+        store.create_frame_array(g, "mask", "bool", store.frame_size, fill_value=False)
+        g.create_array("poses", shape=(T, 4, 4), chunks=(max(T, 1), 4, 4), dtype="float64", fill_value=np.nan)
+    group.attrs["started_at"] = time.time()
+    return seeds
+
+
+@task(name="track-object", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
+def track_object_task(store_path: str, seed: dict, params: TrackingParams, rho_m: float, fingerprint: str) -> dict:
+    """Track one object; write ``objects/<id>/mask`` and ``objects/<id>/poses``; return the tracker's statistics."""
+    store = ScanStore.open(Path(store_path))
+    g = store.root[OBJECTS_GROUP][str(seed["id"])]
+    masks = g["mask"]
+
+    def write(a: int, m: np.ndarray) -> None:
+        masks[a : a + len(m)] = m
+
+    tracker = make_tracker(params, rho_m)
+    poses = tracker.track(VideoSource(store), TrackSeed(**seed), write)
+    g["poses"][...] = poses
+    return {"id": seed["id"], **getattr(tracker, "stats", {})}
+
+
+def _responsible(members: list[dict], t: np.ndarray) -> np.ndarray:
+    """Index into ``members`` (sorted by start) of the interaction that last moved the object at frames ``t``:
+    the first one that has not ended yet, and the last one after all of them."""
+    ends = np.array([m["end"] for m in members])
+    return np.minimum(np.searchsorted(ends, t, side="left"), len(members) - 1)
+
+
+@task(name="objects-suppress", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
+def suppress_objects_task(store_path: str, seeds: list[dict], tracked: list[dict], params: TrackingParams, fingerprint: str) -> StoreRef:
+    """Non-maximum suppression by containment over every ``nms_stride``-th frame; a survivor takes over its
+    duplicates' interactions, and in the frames after one of them moved it (until the next), their masks and
+    poses. Completes the ``objects`` group with attributes ``objects`` (records) and ``tracking`` (statistics)."""
+    store = ScanStore.open(Path(store_path))
+    group = store.root[OBJECTS_GROUP]
+    best = {i["id"]: i for i in store.root["best_frames"].attrs["interactions"]}
+    detections = [Detection(id=s["id"], start=s["start"], end=s["end"], stable=bool(best[s["id"]]["stable"]), best_iou=float(best[s["id"]]["iou"] if best[s["id"]]["iou"] is not None else np.nan)) for s in seeds]
+    T = store.num_frames
+    sampled = np.arange(0, T, params.nms_stride)
+    masks = [np.asarray(group[str(s["id"])]["mask"].get_orthogonal_selection((sampled, slice(None), slice(None)))).reshape(len(sampled), -1) for s in seeds]
+    n = len(seeds)
+    areas = np.array([m.sum(axis=1) for m in masks]).reshape(n, len(sampled))
+    inter = np.zeros((n, n, len(sampled)))
+    for i in range(n):
+        for j in range(i, n):
+            inter[i, j] = inter[j, i] = (masks[i] & masks[j]).sum(axis=1)
+    contains = containment_matrix(areas, inter, params.nms_min_frames)
+    suppressed = suppress_duplicates(contains, detections, params.nms_threshold)
+    records = []
+    for s in seeds:
+        members = sorted([s] + [d for d in seeds if suppressed.get(d["id"]) == s["id"]], key=lambda m: m["start"])
+        records.append({
+            "id": s["id"],
+            "interaction_ids": [m["id"] for m in members],
+            "start": s["start"],
+            "end": s["end"],
+            "best_frame": s["best_frame"],
+            "suppressed": s["id"] in suppressed,
+            "suppressed_by": suppressed.get(s["id"]),
+        })
+        if len(members) > 1 and s["id"] not in suppressed:
+            _take_over(store, group, s["id"], members)
+    stats = sorted(tracked, key=lambda r: r["id"])
+    store.mark_complete(OBJECTS_GROUP, objects=records, tracking=stats, containment=np.where(np.isfinite(contains), contains, -1).round(4).tolist(), compute_s=round(time.time() - float(group.attrs["started_at"]), 3))
+    return StoreRef(store=store_path, group=OBJECTS_GROUP, fingerprint=fingerprint)
+
+
+def _take_over(store: ScanStore, group, survivor: int, members: list[dict]) -> None:
+    """Rewrite the survivor's masks and poses in the frames a merged duplicate is responsible for."""
+    T = store.num_frames
+    owner = np.array([members[k]["id"] for k in _responsible(members, np.arange(T))])
+    target = group[str(survivor)]
+    poses = np.asarray(target["poses"][...])
+    for m in members:
+        if m["id"] == survivor or not (owner == m["id"]).any():
+            continue
+        src = group[str(m["id"])]
+        frames = np.flatnonzero(owner == m["id"])
+        poses[frames] = np.asarray(src["poses"][...])[frames]
+        for a, b in store.frame_ranges():
+            mine = frames[(frames >= a) & (frames < b)]
+            if mine.size:
+                chunk = np.asarray(target["mask"][a:b])
+                chunk[mine - a] = np.asarray(src["mask"][a:b])[mine - a]
+                target["mask"][a:b] = chunk
+    target["poses"][...] = poses
