@@ -240,6 +240,15 @@ class TrackingParams(Section):
     min_inlier_fraction: float = Field(0.2, ge=0, le=1)
     """ICP with fewer matched points than this fraction of the visible model points fails."""
 
+    max_step_m: float = Field(0.05, gt=0)
+    """ICP results moving the object more than this from the prediction between frames are rejected..."""
+
+    max_step_deg: float = Field(20.0, gt=0)
+    """...or rotating it more than this (degrees; a hand turns an object by at most about 4 degrees per frame at 30 fps)."""
+
+    candidate_agreement: float = Field(0.5, ge=0, le=1)
+    """In an interaction frame the tracked mask joins the candidate mask when it covers this fraction of it."""
+
     search_margin_px: int = Field(12, ge=0)
     """Pixels around the rendered silhouette searched for the object (the motion from the prediction)."""
 
@@ -249,7 +258,7 @@ class TrackingParams(Section):
     centre_frames: int = Field(5, ge=1)
     """Frames of candidate points that locate the object at its interaction's start (and end)."""
 
-    place_window_s: float = Field(1.0, gt=0)
+    place_window_s: float = Field(2.0, gt=0)
     """Seconds before the interaction (and after it) whose points near the object show where it rests."""
 
     place_guard_s: float = Field(0.3, ge=0)
@@ -265,7 +274,7 @@ class TrackingParams(Section):
     place_voxel_m: float = Field(0.006, gt=0)
     """Voxel of a resting place's points (noise of 2-3 mm spreads a surface over neighbouring voxels)."""
 
-    place_min_views: int = Field(4, ge=1)
+    place_min_views: int = Field(3, ge=1)
     """A resting place's voxel must be seen in this many sampled frames (the moving hand is not)."""
 
     vanish_margin_m: float = Field(0.02, gt=0)

@@ -34,6 +34,7 @@ from typing import Protocol
 import cv2
 import numpy as np
 from prefect import task
+from scipy import ndimage
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -439,6 +440,9 @@ class GeometricTracker:
         obj_to_cam = invert_rigid(frame.camera) @ pose
         hc, wc = view.rendered.shape
         seen = visible_points(model.points, model.normals, obj_to_cam, view.K, hc, wc, p.surface_tolerance_m)
+        # points behind the hand are not expected to match: they do not count against the inlier fraction
+        u, v, _ = project(model.points[seen] @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3], view.K, hc, wc)
+        seen = seen[~view.arm[v, u]]
         if len(seen) > p.icp_points:
             seen = seen[:: int(np.ceil(len(seen) / p.icp_points))]
         normals = image_normals(view.points)
@@ -452,6 +456,9 @@ class GeometricTracker:
         self.stats["icp_frames"] = self.stats.get("icp_frames", 0) + 1
         if res.inliers < max(p.min_inliers, p.min_inlier_fraction * res.visible):
             return None
+        step_m, step_deg = _motion(obj_to_cam, res.pose)
+        if step_m > p.max_step_m or step_deg > p.max_step_deg:
+            return None  # a jump no hand makes between frames: ICP fell into another minimum (a box's flip)
         return frame.camera @ res.pose
 
     def _surface(self, view: _View, model: ObjectModel, obj_to_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -517,11 +524,18 @@ class GeometricTracker:
         """After a failed fit inside the interaction: ICP from the last pose moved so that the model's visible
         points' centroid lands on the centroid of the frame's candidate points (the hand moved the object on)."""
         p = self.params
+        obj_to_cam = invert_rigid(frame.camera) @ last
+        pts = camera_points(frame.depth, video.K)
         sel = frame.candidate & ~frame.arm & np.isfinite(frame.depth)
         if sel.sum() < p.min_inliers:
-            return None
-        target = camera_points(frame.depth, video.K)[sel].astype(np.float64).mean(axis=0)
-        obj_to_cam = invert_rigid(frame.camera) @ last
+            # no candidate: the off-scene, non-arm points near where the object was
+            reach = float(np.linalg.norm(model.points, axis=1).max()) + p.place_margin_m
+            with np.errstate(invalid="ignore"):
+                sel = ~_dilate(frame.arm, p.arm_dilation_px) & (np.asarray(frame.distance, np.float32) >= self.rho_m)
+                sel &= np.linalg.norm(pts - obj_to_cam[:3, 3].astype(np.float32), axis=-1) <= reach
+            if sel.sum() < p.min_inliers:
+                return None
+        target = pts[sel].astype(np.float64).mean(axis=0)
         seen = visible_points(model.points, model.normals, obj_to_cam, video.K, video.h, video.w, p.surface_tolerance_m)
         if not len(seen):
             return None
@@ -606,6 +620,19 @@ class GeometricTracker:
         gone.rebuild()
         return gone
 
+    def _with_candidate(self, frame: Frame, mask: np.ndarray | None) -> np.ndarray | None:
+        """An interaction frame's mask: the candidate (the moving blob at the fingertips, arm removed), joined
+        by the tracked model's mask where the two agree (it covers what the candidate misses: parts resting
+        on the hand, missing depth). They disagree when tracking drifted; the candidate is then kept alone."""
+        p = self.params
+        cand = frame.candidate & ~_dilate(frame.arm, p.arm_dilation_px)
+        n = int(cand.sum())
+        if mask is None:
+            return cand if n >= p.min_mask_px else None
+        if n < p.min_mask_px:
+            return mask
+        return cand | mask if (mask & cand).sum() >= p.candidate_agreement * n else cand
+
     def _mask(self, video: VideoSource, frame: Frame, model: ObjectModel, pose: np.ndarray) -> tuple[np.ndarray | None, bool]:
         """The mask of ``model`` at ``pose`` in ``frame`` (None when it is empty) and whether the depth sees
         through where it should be (the object is not there)."""
@@ -617,9 +644,11 @@ class GeometricTracker:
         n_near, n_behind = int(near.sum()), int(behind.sum())
         if n_near < p.min_mask_px or n_near < p.presence_fraction * (n_near + n_behind):
             return None, n_behind >= p.min_mask_px
-        holes = np.isfinite(view.rendered) & ~np.isfinite(view.points[..., 2]) & ~view.arm
+        # missing depth (dark, shiny or grazing surfaces) inside the silhouette or enclosed by the mask is the object's
+        no_depth = ~np.isfinite(view.points[..., 2]) & ~view.arm
+        filled = ndimage.binary_fill_holes(near)
         out = np.zeros((video.h, video.w), bool)
-        out[view.box] = near | holes
+        out[view.box] = near | (no_depth & (np.isfinite(view.rendered) | filled))
         return out, False
 
     def track(self, video: VideoSource, seed: TrackSeed, write_masks: Callable[[int, np.ndarray], None]) -> np.ndarray:
@@ -657,6 +686,7 @@ class GeometricTracker:
                     mask, gone = (self._mask(video, frame, model, poses[t]) if np.isfinite(poses[t, 0, 0]) else (None, False))
                     if gone:
                         poses[t] = np.nan
+                    mask = self._with_candidate(frame, mask)
                 else:
                     place = before if t < seed.start else after
                     mask = self._mask(video, frame, place, identity)[0] if place is not None and len(place) else None
