@@ -599,8 +599,8 @@ class GeometricTracker:
         return place
 
     def _vanished(self, video: VideoSource, place: ObjectModel, frames: range) -> ObjectModel:
-        """The points of ``place`` that ``frames`` see through (depth behind them) at least as often as on them:
-        where the object stood before the hand took it away."""
+        """The points of ``place`` that ``frames`` see through (depth behind them) often enough: where the object
+        stood before the hand took it away (the table around it is seen on, never through)."""
         p = self.params
         through = np.zeros(len(place), np.int64)
         on = np.zeros(len(place), np.int64)
@@ -614,7 +614,7 @@ class GeometricTracker:
             with np.errstate(invalid="ignore"):
                 through += ok & (d > cam[:, 2] + p.vanish_margin_m)
                 on += ok & (np.abs(d - cam[:, 2]) <= p.surface_tolerance_m)
-        keep = (through >= p.vanish_min_frames) & (through >= on)
+        keep = (through >= p.vanish_min_frames) & (through >= p.vanish_fraction * (through + on))
         gone = ObjectModel(place.voxel, 1)
         gone.add(place.points[keep], place.normals[keep])
         gone.rebuild()

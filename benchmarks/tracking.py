@@ -1,0 +1,166 @@
+"""Mask-tracking accuracy and speed on a folder of synthetic captures (each a `pickscan synth` output).
+
+For every scan folder (holding scan.r3d and gt.zarr) this runs `pickscan run scan.r3d --until tracking` in a
+fresh process (discovery steps come from the cache when the run folder already holds them), then compares
+every surviving object's masks with the ground truth and prints the figures of issue 5:
+
+* each surviving object is matched to the true object whose interactions overlap its interactions most;
+* mean mask IoU over the true interaction frames of that object, and over all frames where it is visible
+  (at least 100 true pixels, the reference's minimum blob at 192x256); frames where it is visible and the
+  mask is empty count as 0;
+* wrong-object frames: frames where an object's mask covers more pixels of another true object than of its own;
+* surviving duplicates: survivors matched to a true object that already has one; handled objects missed;
+* frames/s per object: the tracker's own timing (frames / seconds of its task), median over objects.
+
+    .venv/bin/python benchmarks/tracking.py /tmp/bench [--out /tmp/wt5runs] [--only twice-s0 ...] [--set arm.backend=gt]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import zarr
+
+from storage.ground_truth import GroundTruth
+
+#: A true object is visible in a frame when it covers at least this many pixels.
+MIN_VISIBLE_PX = 100
+
+
+def run_scan(scan_dir: Path, out: Path, extra: list[str]) -> dict:
+    cmd = [sys.executable, "-m", "flows.cli", "run", str(scan_dir / "scan.r3d"), "--out", str(out), "--until", "tracking", *extra]
+    started = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PICKSCAN_PROGRESS": "0"})
+    return {"rc": done.returncode, "stderr": done.stderr[-2000:], "seconds": time.perf_counter() - started}
+
+
+def match_object(record: dict, interactions: dict[int, tuple[int, int]], truth: np.ndarray) -> int | None:
+    """The true object whose handled spans overlap the object's interaction spans most (None: no overlap)."""
+    overlap: dict[int, int] = {}
+    for i in record["interaction_ids"]:
+        s, e = interactions[i]
+        for k, a, b in truth.tolist():
+            overlap[k] = overlap.get(k, 0) + max(0, min(e, b) - max(s, a) + 1)
+    if not overlap or max(overlap.values()) == 0:
+        return None
+    return max(overlap, key=overlap.get)
+
+
+def evaluate_object(mask: zarr.Array, gt: GroundTruth, k: int, chunk: int = 128) -> dict:
+    """IoU per frame over visible frames, the interaction-frame subset, wrong-object frames, chunk by chunk."""
+    T = gt.num_frames
+    handled = np.zeros(T, bool)
+    for kk, a, b in gt.interactions.tolist():
+        if kk == k:
+            handled[a : b + 1] = True
+    ious, inter_ious, wrong = [], [], 0
+    for a in range(0, T, chunk):
+        b = min(T, a + chunk)
+        m = np.asarray(mask[a:b]).reshape(b - a, -1)
+        inst = np.asarray(gt.instance[a:b]).reshape(b - a, -1)
+        own = inst == k + 1
+        area = own.sum(axis=1)
+        inter = (m & own).sum(axis=1)
+        union = (m | own).sum(axis=1)
+        iou = np.where(union > 0, inter / np.maximum(union, 1), np.nan)
+        visible = area >= MIN_VISIBLE_PX
+        ious.extend(iou[visible].tolist())
+        inter_ious.extend(iou[visible & handled[a:b]].tolist())
+        for f in np.flatnonzero(m.any(axis=1)):
+            labels = inst[f][m[f]]
+            others = labels[(labels > 0) & (labels != GroundTruth.ARM_ID) & (labels != k + 1)]
+            if others.size and np.bincount(others).max() > np.count_nonzero(labels == k + 1):
+                wrong += 1
+    return {
+        "iou_interaction": float(np.mean(inter_ious)) if inter_ious else float("nan"),
+        "iou_visible": float(np.mean(ious)) if ious else float("nan"),
+        "interaction_frames": len(inter_ious),
+        "visible_frames": len(ious),
+        "wrong_frames": wrong,
+    }
+
+
+def evaluate(scan_dir: Path, run_dir: Path) -> dict:
+    gt = GroundTruth.open(scan_dir / "gt.zarr")
+    store = zarr.open_group(str(run_dir / "scan.zarr"), mode="r")
+    records = json.loads((run_dir / "objects.json").read_text())["objects"]
+    interactions = {r["id"]: (r["start"], r["end"]) for r in records}
+    stats = {s["id"]: s for s in store["objects"].attrs["tracking"]}
+    survivors, taken, duplicates = [], set(), 0
+    for r in records:
+        if r["suppressed"]:
+            continue
+        k = match_object(r, interactions, gt.interactions)
+        fps = stats[r["id"]].get("frames_per_s")
+        if k is None:
+            survivors.append({"id": r["id"], "object": None, "fps": fps})
+            continue
+        duplicates += k in taken
+        taken.add(k)
+        survivors.append({"id": r["id"], "object": gt.object_names[k], "fps": fps, **evaluate_object(store["objects"][str(r["id"])]["mask"], gt, k)})
+    handled = {int(k) for k in gt.interactions[:, 0].tolist()}
+    timings = json.loads((run_dir / "timings.json").read_text())
+    return {
+        "frames": gt.num_frames,
+        "objects": len(records),
+        "survivors": survivors,
+        "duplicates": duplicates,
+        "unmatched": sum(s["object"] is None for s in survivors),
+        "missed": len(handled - taken),
+        "fps_per_object": [stats[i]["frames_per_s"] for i in sorted(stats)],
+        "tracking_s": timings.get("objects", {}).get("compute_s"),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("dataset", type=Path)
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--only", nargs="*", default=None)
+    parser.add_argument("--set", dest="overrides", action="append", default=[], help="passed to pickscan run")
+    args = parser.parse_args()
+    out = args.out or args.dataset.parent / f"{args.dataset.name}-runs"
+    scans = sorted(p for p in args.dataset.iterdir() if (p / "gt.zarr").is_dir() and (p / "scan.r3d").is_file())
+    if args.only:
+        scans = [p for p in scans if p.name in args.only]
+    extra = [x for o in args.overrides for x in ("--set", o)]
+    print(f"cores: {len(os.sched_getaffinity(0))}; {len(scans)} scans; {time.strftime('%Y-%m-%d')}; overrides: {args.overrides or 'none'}")
+    print(f"{'scan':<14} {'obj':>3} {'true object':<16} {'IoU inter':>9} {'IoU vis':>7} {'frames i/v':>11} {'wrong':>5} {'f/s':>6}")
+    rows = []
+    for scan in scans:
+        measured = run_scan(scan, out / scan.name, extra)
+        if measured["rc"] != 0:
+            print(f"{scan.name:<14} FAILED: {measured['stderr'].strip().splitlines()[-1:]}")
+            continue
+        r = evaluate(scan, out / scan.name)
+        rows.append((scan.name, r))
+        for s in r["survivors"]:
+            if s["object"] is None:
+                print(f"{scan.name:<14} {s['id']:>3} {'(no true object)':<16}")
+                continue
+            f = s["fps"]
+            print(f"{scan.name:<14} {s['id']:>3} {s['object']:<16} {s['iou_interaction']:>9.3f} {s['iou_visible']:>7.3f} {s['interaction_frames']:>5}/{s['visible_frames']:<5} {s['wrong_frames']:>5} {'' if f is None else f'{f:.0f}':>6}")
+        print(f"{scan.name:<14} objects {r['objects']}, survivors {len(r['survivors'])}, surviving duplicates {r['duplicates']}, unmatched {r['unmatched']}, handled objects missed {r['missed']}; frames/s per object median {statistics.median(r['fps_per_object']) if r['fps_per_object'] else float('nan'):.0f}")
+    if not rows:
+        return
+    matched = [s for _, r in rows for s in r["survivors"] if s["object"] is not None]
+    print()
+    if matched:
+        print(f"mean IoU over interaction frames {np.nanmean([s['iou_interaction'] for s in matched]):.3f} (target >= 0.85), over visible frames {np.nanmean([s['iou_visible'] for s in matched]):.3f} (target >= 0.80)")
+    print(f"wrong-object frames {sum(s['wrong_frames'] for s in matched)} (target 0); surviving duplicates {sum(r['duplicates'] for _, r in rows)} (target 0)")
+    fps = [f for _, r in rows for f in r["fps_per_object"]]
+    if fps:
+        print(f"frames/s per object: median {statistics.median(fps):.0f}, min {min(fps):.0f} (target >= 100)")
+    (out / "tracking-benchmark.json").write_text(json.dumps({n: r for n, r in rows}, indent=2, default=float))
+
+
+if __name__ == "__main__":
+    main()

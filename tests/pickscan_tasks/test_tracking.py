@@ -1,0 +1,163 @@
+"""The geometric tracker: convention pins of its pieces, and a whole track on a hand-made scene (an object
+lifted, put down elsewhere, then left behind by the camera)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pickscan_tasks.config import TrackingParams
+from pickscan_tasks.tracking import (
+    Frame,
+    GeometricTracker,
+    ObjectModel,
+    TrackSeed,
+    _responsible,
+    icp_to_segment,
+    image_normals,
+    render_depth,
+)
+
+K = np.array([[60.0, 0.0, 31.5], [0.0, 60.0, 23.5], [0.0, 0.0, 1.0]])
+H, W = 48, 64
+
+
+def test_render_depth_puts_a_point_at_its_pixel_with_its_depth():
+    depth, raw = render_depth(np.array([[0.0, 0.0, 2.0], [0.5, 0.0, 1.0]]), K, H, W, spacing_m=0.001)
+    # (0,0,2) projects to the principal point (31.5, 23.5), rounded to (32, 24) (numpy rounds half to even)
+    assert raw[24, 32] == 2.0 and raw[24, 62] == 1.0  # u = 60 * 0.5 / 1 + 31.5 = 61.5 -> 62
+    assert np.isinf(raw).sum() == H * W - 2
+    assert depth[24, 32] == 2.0 and np.isfinite(depth[23:26, 31:34]).all()  # splatted to 3x3 (at least radius 1)
+    assert np.isinf(depth[0, 0])  # far from both points: nothing, and no FLT_MAX from OpenCV's padding
+
+
+def test_image_normals_of_a_fronto_parallel_plane_face_the_camera():
+    rays = np.stack([*np.meshgrid((np.arange(W) - K[0, 2]) / K[0, 0], (np.arange(H) - K[1, 2]) / K[1, 1]), np.ones((H, W))], axis=-1)
+    normals = image_normals((rays * 1.5).astype(np.float32))
+    assert np.allclose(normals[1:-1, 1:-1], [0, 0, -1], atol=1e-5)
+    assert np.isnan(normals[0]).all() and np.isnan(normals[:, -1]).all()  # no central difference at the border
+
+
+def _box_points(size=(0.10, 0.06, 0.04), step=0.004) -> tuple[np.ndarray, np.ndarray]:
+    """Points and outward normals on the surface of an axis-aligned box centred at the origin."""
+    half = np.asarray(size) / 2
+    pts, nrm = [], []
+    for axis in range(3):
+        for sign in (-1, 1):
+            a, b = [i for i in range(3) if i != axis]
+            ga, gb = np.meshgrid(np.arange(-half[a], half[a] + 1e-9, step), np.arange(-half[b], half[b] + 1e-9, step))
+            p = np.zeros((ga.size, 3))
+            p[:, a], p[:, b], p[:, axis] = ga.ravel(), gb.ravel(), sign * half[axis]
+            n = np.zeros_like(p)
+            n[:, axis] = sign
+            pts.append(p)
+            nrm.append(n)
+    return np.concatenate(pts), np.concatenate(nrm)
+
+
+def test_icp_to_segment_recovers_a_small_motion_of_a_box():
+    pts, _ = _box_points(step=0.004)  # the model, sparser than the measurement
+    dense, dense_n = _box_points(step=0.0015)
+    truth = np.eye(4)
+    c, s = np.cos(np.radians(5)), np.sin(np.radians(5))
+    truth[:3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
+    truth[:3, 3] = [0.01, -0.005, 0.6]
+    target = dense @ truth[:3, :3].T + truth[:3, 3]
+    init = np.eye(4)
+    init[:3, 3] = [0.0, 0.0, 0.6]
+    res = icp_to_segment(pts, init, target, dense_n @ truth[:3, :3].T, iterations=30, gate_m=0.03, point_weight=0.3)
+    assert np.abs(res.pose[:3, 3] - truth[:3, 3]).max() < 1e-3  # within the measurement's point spacing
+    assert np.abs(res.pose[:3, :3] - truth[:3, :3]).max() < 1e-2
+    assert res.inliers == len(pts)
+
+
+def test_object_model_keeps_voxels_seen_often_enough():
+    model = ObjectModel(voxel_m=0.01, min_views=2)
+    up = np.array([[0.0, 0.0, 1.0]])
+    model.add(np.array([[0.001, 0.001, 0.001]]), up)
+    model.rebuild()
+    assert len(model) == 0  # one observation < min_views
+    model.add(np.array([[0.009, 0.002, 0.003]]), up)  # same voxel
+    model.add(np.array([[0.5, 0.5, 0.5], [np.nan, 0.0, 0.0]]), np.array([[1.0, 0, 0], [1.0, 0, 0]]), weight=2)
+    model.rebuild()
+    assert np.allclose(np.sort(model.points, axis=0), [[0.005, 0.005, 0.005], [0.505, 0.505, 0.505]])  # voxel centres
+    assert np.allclose(model.normals[np.argmin(model.points[:, 0])], [0, 0, 1])
+
+
+def test_responsible_interaction_is_the_first_not_yet_ended():
+    members = [{"id": 4, "start": 10, "end": 20}, {"id": 7, "start": 50, "end": 60}]
+    assert _responsible(members, np.array([0, 20, 21, 60, 99])).tolist() == [0, 0, 1, 1, 1]
+
+
+# ------------------------------------------------------------------ a whole track on a hand-made scene
+
+FPS, T, START, END, BEST = 10.0, 70, 24, 38, 31
+SQUARE = 0.05  # half-width of the object's front face, metres
+WALL_Z, OBJECT_Z = 1.0, 0.5
+
+
+def _object_offset(t: int) -> float:
+    """Height of the object: it rests, is lifted 15 cm during the interaction, then rests there."""
+    return 0.15 * float(np.clip((t - START) / (END - START), 0.0, 1.0))
+
+
+def _camera(t: int) -> np.ndarray:
+    """The camera looks along +z; after the interaction it pans 0.6 m sideways, leaving the object behind."""
+    pose = np.eye(4)
+    pose[0, 3] = 0.6 * float(np.clip((t - 50) / 12, 0.0, 1.0))
+    return pose
+
+
+class _Scene:
+    """A VideoSource stand-in: a square slab (the object) in front of a wall; no arm. The candidate mask is the
+    object during the interaction; the distance to the initial scene is large wherever the object is not at
+    its first place."""
+
+    K, num_frames, h, w, chunk, fps = K, T, H, W, 16, FPS
+
+    def __init__(self) -> None:
+        self.cameras = np.stack([_camera(t) for t in range(T)])
+
+    def truth(self, t: int) -> np.ndarray:
+        cam = self.cameras[t]
+        u, v = np.meshgrid(np.arange(W), np.arange(H))
+        x = (u - K[0, 2]) / K[0, 0] * OBJECT_Z + cam[0, 3]
+        y = (v - K[1, 2]) / K[1, 1] * OBJECT_Z
+        return (np.abs(x) <= SQUARE) & (np.abs(y + _object_offset(t)) <= SQUARE)  # y points down: lifted = -y
+
+    def frame(self, t: int) -> Frame:
+        obj = self.truth(t)
+        depth = np.where(obj, OBJECT_Z, WALL_Z).astype(np.float32)
+        moved = obj & (t >= START)
+        return Frame(
+            depth=depth,
+            arm=np.zeros((H, W), bool),
+            candidate=obj & (START <= t <= END),
+            distance=np.where(moved, 0.5, 0.0).astype(np.float16),
+            camera=self.cameras[t],
+        )
+
+
+def test_tracks_an_object_lifted_put_down_and_left_out_of_view():
+    scene = _Scene()
+    masks = np.zeros((T, H, W), bool)
+
+    def write(a: int, m: np.ndarray) -> None:
+        assert a % scene.chunk == 0  # chunk-aligned writes
+        masks[a : a + len(m)] = m
+
+    params = TrackingParams(place_window_s=1.0)
+    poses = GeometricTracker(params, rho_m=0.02).track(scene, TrackSeed(id=0, start=START, end=END, best_frame=BEST), write)
+    truth = np.stack([scene.truth(t) for t in range(T)])
+    visible = truth.reshape(T, -1).sum(axis=1) >= 20
+    inter = (masks & truth).reshape(T, -1).sum(axis=1)
+    union = (masks | truth).reshape(T, -1).sum(axis=1)
+    iou = np.where(union > 0, inter / np.maximum(union, 1), 1.0)
+    assert iou[visible].min() >= 0.9  # measured 1.00 on this noiseless scene
+    gone = truth.reshape(T, -1).sum(axis=1) == 0
+    assert gone[-5:].all() and not masks[gone].any()  # out of view: empty, not wrong
+    # the object frame: origin at the best frame's centroid, axes parallel to the world's
+    centroid = np.array([0.0, -_object_offset(BEST), OBJECT_Z])
+    assert np.allclose(poses[BEST][:3, :3], np.eye(3)) and np.abs(poses[BEST][:3, 3] - centroid).max() < 2e-3
+    lifted = poses[END][:3, 3] - poses[START][:3, 3]
+    assert lifted == pytest.approx([0.0, -0.15, 0.0], abs=0.01)  # tracked through the interaction (measured -0.154)
