@@ -10,7 +10,8 @@ every surviving object's masks with the ground truth and prints the figures of i
   mask is empty count as 0;
 * wrong-object frames: frames where an object's mask covers more pixels of another true object than of its own;
 * surviving duplicates: survivors matched to a true object that already has one; handled objects missed;
-* frames/s per object: the tracker's own timing (frames / seconds of its task), median over objects.
+* frames/s per object: the tracker's own timing, frames / wall seconds of its task (objects run in parallel on
+  the cores, and the machine may be shared) and frames / CPU seconds of its thread (one core's worth).
 
     .venv/bin/python benchmarks/tracking.py /tmp/bench [--out /tmp/wt5runs] [--only twice-s0 ...] [--set arm.backend=gt]
 """
@@ -100,12 +101,13 @@ def evaluate(scan_dir: Path, run_dir: Path) -> dict:
             continue
         k = match_object(r, interactions, gt.interactions)
         fps = stats[r["id"]].get("frames_per_s")
+        cpu_fps = stats[r["id"]].get("frames_per_cpu_s")
         if k is None:
-            survivors.append({"id": r["id"], "object": None, "fps": fps})
+            survivors.append({"id": r["id"], "object": None, "fps": fps, "cpu_fps": cpu_fps})
             continue
         duplicates += k in taken
         taken.add(k)
-        survivors.append({"id": r["id"], "object": gt.object_names[k], "fps": fps, **evaluate_object(store["objects"][str(r["id"])]["mask"], gt, k)})
+        survivors.append({"id": r["id"], "object": gt.object_names[k], "fps": fps, "cpu_fps": cpu_fps, **evaluate_object(store["objects"][str(r["id"])]["mask"], gt, k)})
     handled = {int(k) for k in gt.interactions[:, 0].tolist()}
     timings = json.loads((run_dir / "timings.json").read_text())
     return {
@@ -116,6 +118,7 @@ def evaluate(scan_dir: Path, run_dir: Path) -> dict:
         "unmatched": sum(s["object"] is None for s in survivors),
         "missed": len(handled - taken),
         "fps_per_object": [stats[i]["frames_per_s"] for i in sorted(stats)],
+        "cpu_fps_per_object": [stats[i]["frames_per_cpu_s"] for i in sorted(stats)],
         "tracking_s": timings.get("objects", {}).get("compute_s"),
     }
 
@@ -133,7 +136,7 @@ def main() -> None:
         scans = [p for p in scans if p.name in args.only]
     extra = [x for o in args.overrides for x in ("--set", o)]
     print(f"cores: {len(os.sched_getaffinity(0))}; {len(scans)} scans; {time.strftime('%Y-%m-%d')}; overrides: {args.overrides or 'none'}")
-    print(f"{'scan':<14} {'obj':>3} {'true object':<16} {'IoU inter':>9} {'IoU vis':>7} {'frames i/v':>11} {'wrong':>5} {'f/s':>6}")
+    print(f"{'scan':<14} {'obj':>3} {'true object':<16} {'IoU inter':>9} {'IoU vis':>7} {'frames i/v':>11} {'wrong':>5} {'f/s':>6} {'f/cpu-s':>7}")
     rows = []
     for scan in scans:
         measured = run_scan(scan, out / scan.name, extra)
@@ -147,7 +150,7 @@ def main() -> None:
                 print(f"{scan.name:<14} {s['id']:>3} {'(no true object)':<16}")
                 continue
             f = s["fps"]
-            print(f"{scan.name:<14} {s['id']:>3} {s['object']:<16} {s['iou_interaction']:>9.3f} {s['iou_visible']:>7.3f} {s['interaction_frames']:>5}/{s['visible_frames']:<5} {s['wrong_frames']:>5} {'' if f is None else f'{f:.0f}':>6}")
+            print(f"{scan.name:<14} {s['id']:>3} {s['object']:<16} {s['iou_interaction']:>9.3f} {s['iou_visible']:>7.3f} {s['interaction_frames']:>5}/{s['visible_frames']:<5} {s['wrong_frames']:>5} {'' if f is None else f'{f:.0f}':>6} {s['cpu_fps']:>7.0f}")
         print(f"{scan.name:<14} objects {r['objects']}, survivors {len(r['survivors'])}, surviving duplicates {r['duplicates']}, unmatched {r['unmatched']}, handled objects missed {r['missed']}; frames/s per object median {statistics.median(r['fps_per_object']) if r['fps_per_object'] else float('nan'):.0f}")
     if not rows:
         return
@@ -157,8 +160,10 @@ def main() -> None:
         print(f"mean IoU over interaction frames {np.nanmean([s['iou_interaction'] for s in matched]):.3f} (target >= 0.85), over visible frames {np.nanmean([s['iou_visible'] for s in matched]):.3f} (target >= 0.80)")
     print(f"wrong-object frames {sum(s['wrong_frames'] for s in matched)} (target 0); surviving duplicates {sum(r['duplicates'] for _, r in rows)} (target 0)")
     fps = [f for _, r in rows for f in r["fps_per_object"]]
+    cpu = [f for _, r in rows for f in r["cpu_fps_per_object"]]
     if fps:
-        print(f"frames/s per object: median {statistics.median(fps):.0f}, min {min(fps):.0f} (target >= 100)")
+        print(f"frames/s per object (wall, objects in parallel): median {statistics.median(fps):.0f}, min {min(fps):.0f} (target >= 100)")
+        print(f"frames per CPU-second per object (one core): median {statistics.median(cpu):.0f}, min {min(cpu):.0f}")
     (out / "tracking-benchmark.json").write_text(json.dumps({n: r for n, r in rows}, indent=2, default=float))
 
 

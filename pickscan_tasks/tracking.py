@@ -130,22 +130,27 @@ def camera_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     return (unit_rays(K, h, w) * depth.reshape(-1, 1).astype(np.float32)).reshape(h, w, 3)
 
 
-def image_normals(points: np.ndarray) -> np.ndarray:
+def image_normals(points: np.ndarray, where: np.ndarray | None = None) -> np.ndarray:
     """Unit normals of an organised (h,w,3) point image from central differences, facing the camera.
+
+    Args:
+        points: (h,w,3) camera-frame points, NaN = none.
+        where: (h,w) bool pixels to compute (all by default; the rest stay NaN, which saves time).
 
     Returns:
         (h,w,3) float32; NaN at the border, next to missing points and where the differences are degenerate.
     """
+    h, w, _ = points.shape
     n = np.full(points.shape, np.nan, np.float32)
-    dx = points[1:-1, 2:] - points[1:-1, :-2]
-    dy = points[2:, 1:-1] - points[:-2, 1:-1]
-    c = np.cross(dx, dy)
-    norm = np.linalg.norm(c, axis=-1, keepdims=True)
+    inner = np.zeros((h, w), bool)
+    inner[1:-1, 1:-1] = True
+    r, c = np.nonzero(inner if where is None else inner & where)
+    cross = np.cross(points[r, c + 1] - points[r, c - 1], points[r + 1, c] - points[r - 1, c])
     with np.errstate(invalid="ignore", divide="ignore"):
-        c = c / norm
-    flip = (c * points[1:-1, 1:-1]).sum(axis=-1) > 0  # a surface facing the camera has n . p < 0
-    c[flip] *= -1
-    n[1:-1, 1:-1] = c
+        cross /= np.linalg.norm(cross, axis=-1, keepdims=True)
+    flip = (cross * points[r, c]).sum(axis=-1) > 0  # a surface facing the camera has n . p < 0
+    cross[flip] *= -1
+    n[r, c] = cross
     return n
 
 
@@ -445,8 +450,8 @@ class GeometricTracker:
         seen = seen[~view.arm[v, u]]
         if len(seen) > p.icp_points:
             seen = seen[:: int(np.ceil(len(seen) / p.icp_points))]
-        normals = image_normals(view.points)
         sel = _dilate(np.isfinite(view.rendered), p.search_margin_px) & ~view.arm & view.moved & np.isfinite(view.points[..., 2])
+        normals = image_normals(view.points, sel)
         sel &= _facing(view.points, normals, p.min_facing_cos)
         if p.icp_target_candidate and (view.candidate & sel).sum() >= p.min_inliers:
             sel &= view.candidate
@@ -489,7 +494,7 @@ class GeometricTracker:
         idx = np.flatnonzero(sel)
         if not idx.size or model.tree is None:
             return
-        normals = image_normals(view.points).reshape(-1, 3)[idx].astype(np.float64)
+        normals = image_normals(view.points, sel).reshape(-1, 3)[idx].astype(np.float64)
         pts = view.points.reshape(-1, 3)[idx].astype(np.float64)
         R, t = obj_to_cam[:3, :3], obj_to_cam[:3, 3]
         obj, obj_n = (pts - t) @ R, normals @ R
@@ -587,16 +592,22 @@ class GeometricTracker:
         for t in frames:
             f = video.frame(t)
             pts = camera_points(f.depth, video.K)
-            sel = ~_dilate(f.arm, p.arm_dilation_px) & np.isfinite(pts[..., 2]) & _facing(pts, image_normals(pts), p.min_facing_cos)
+            R, t_ = f.camera[:3, :3], f.camera[:3, 3]
+            with np.errstate(invalid="ignore"):
+                sel = ~_dilate(f.arm, p.arm_dilation_px) & (np.linalg.norm(pts @ R.T.astype(np.float32) + (t_ - centre).astype(np.float32), axis=-1) <= radius)
             if off_scene:
                 sel &= np.asarray(f.distance, np.float32) >= self.rho_m
-            R, t_ = f.camera[:3, :3], f.camera[:3, 3]
-            world = pts[sel].astype(np.float64) @ R.T + t_
-            normals = image_normals(pts)[sel].astype(np.float64) @ R.T
-            close = np.linalg.norm(world - centre, axis=1) <= radius
-            place.add(world[close], normals[close])
+            normals = image_normals(pts, sel)
+            sel &= _facing(pts, normals, p.min_facing_cos)
+            place.add(pts[sel].astype(np.float64) @ R.T + t_, normals[sel].astype(np.float64) @ R.T)
         place.rebuild()
         return place
+
+    @staticmethod
+    def _largest(places) -> ObjectModel | None:
+        """The place with the most points; None when there is none with any."""
+        best = max(places, key=len, default=None)
+        return best if best is not None and len(best) else None
 
     def _vanished(self, video: VideoSource, place: ObjectModel, frames: range) -> ObjectModel:
         """The points of ``place`` that ``frames`` see through (depth behind them) often enough: where the object
@@ -652,7 +663,7 @@ class GeometricTracker:
         return out, False
 
     def track(self, video: VideoSource, seed: TrackSeed, write_masks: Callable[[int, np.ndarray], None]) -> np.ndarray:
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), time.thread_time()
         p = self.params
         T = video.num_frames
         poses = np.full((T, 4, 4), np.nan)
@@ -668,14 +679,17 @@ class GeometricTracker:
             window = max(1, int(round(p.place_window_s * video.fps)))
             guard = int(round(p.place_guard_s * video.fps))
             stride = max(1, int(round(video.fps / p.place_fps)))
-            centre = self._candidate_centre(video, range(seed.start, seed.end + 1))
-            if centre is not None:
-                lo = max(0, seed.start - guard - window)
-                seen = self._place(video, range(lo, max(lo, seed.start - guard), stride), centre, radius, off_scene=False)
-                before = self._vanished(video, seen, range(seed.start + guard, seed.end + 1, stride)) if len(seen) else None
-            centre = self._candidate_centre(video, range(seed.end, seed.start - 1, -1))
-            if centre is not None and seed.end + guard < T:
-                after = self._place(video, range(seed.end + guard, min(T, seed.end + guard + window), stride), centre, radius, off_scene=True)
+            known = np.flatnonzero(np.isfinite(poses[seed.start : seed.end + 1, 0, 0])) + seed.start
+            # where the object is at the interaction's ends: the candidates there, or the tracked pose
+            starts = [self._candidate_centre(video, range(seed.start, seed.end + 1)), poses[known[0], :3, 3] if known.size else None]
+            ends = [self._candidate_centre(video, range(seed.end, seed.start - 1, -1)), poses[known[-1], :3, 3] if known.size else None]
+            lo = max(0, seed.start - guard - window)
+            sampled = range(lo, max(lo, seed.start - guard), stride)
+            during = range(seed.start + guard, seed.end + 1, stride)
+            before = self._largest(self._vanished(video, self._place(video, sampled, c, radius, off_scene=False), during) for c in starts if c is not None)
+            if seed.end + guard < T:
+                sampled = range(seed.end + guard, min(T, seed.end + guard + window), stride)
+                after = self._largest(self._place(video, sampled, c, radius, off_scene=True) for c in ends if c is not None)
         masked = 0
         for a in range(0, T, video.chunk):
             z = min(T, a + video.chunk)
@@ -695,8 +709,9 @@ class GeometricTracker:
                     masked += 1
             write_masks(a, out)
         self._rest_poses(model, poses, seed, before, after)
-        seconds = time.perf_counter() - started
-        self.stats.update(frames=T, seconds=round(seconds, 3), frames_per_s=round(T / max(seconds, 1e-9), 1), model_points=len(model), mask_frames=masked,
+        seconds, cpu = time.perf_counter() - started, time.thread_time() - cpu_started
+        self.stats.update(frames=T, seconds=round(seconds, 3), frames_per_s=round(T / max(seconds, 1e-9), 1), cpu_s=round(cpu, 3),
+                          frames_per_cpu_s=round(T / max(cpu, 1e-9), 1), model_points=len(model), mask_frames=masked,
                           before_points=len(before) if before is not None else 0, after_points=len(after) if after is not None else 0)
         return poses
 

@@ -1,22 +1,23 @@
-"""`pickscan run --until discovery` end to end on a tiny synthetic capture, against its ground truth."""
+"""`pickscan run --until tracking` end to end on a tiny synthetic capture, against its ground truth."""
 
 from __future__ import annotations
 
 import json
 
+import numpy as np
 import yaml
 
-from pickscan_tasks.metrics import temporal_iou
+from pickscan_tasks.metrics import masks_iou, temporal_iou
 from storage.ground_truth import GroundTruth
 from storage.store import ScanStore
 from tests.flows.test_cli import run_cli
 
 
-def test_run_discovers_the_handled_object_and_caches_every_step(prefect_server, tiny_scan, tmp_path):
+def test_run_discovers_and_tracks_the_handled_object_and_caches_every_step(prefect_server, tiny_scan, tmp_path):
     tiny_capture = tiny_scan.out
     gt = GroundTruth.open(tiny_capture / "gt.zarr")
     out = tmp_path / "run"
-    done = run_cli("run", tiny_capture / "scan.r3d", "--out", out, "--until", "discovery")
+    done = run_cli("run", tiny_capture / "scan.r3d", "--out", out, "--until", "tracking")
     assert done.returncode == 0, done.stderr
     discovery = json.loads((out / "discovery.json").read_text())
     assert set(discovery) == {"fps", "static_end_frame", "interactions"} and discovery["fps"] == gt.fps
@@ -32,19 +33,31 @@ def test_run_discovers_the_handled_object_and_caches_every_step(prefect_server, 
         assert arr.shape == (gt.num_frames, *store.frame_size) and str(arr.dtype) == dtype
     assert store.root["poses"]["refined"].shape == (gt.num_frames, 4, 4)
     assert yaml.safe_load((out / "params.yaml").read_text())["best_frame"]["iou_threshold"] == 0.75
+    # tracking: one object, its masks and poses in the store, the object frame of the contract
+    (record,) = json.loads((out / "objects.json").read_text())["objects"]
+    assert record == {"id": 0, "interaction_ids": [0], "start": found[0]["start"], "end": found[0]["end"], "best_frame": found[0]["best_frame"], "suppressed": False, "suppressed_by": None}
+    assert store.root["objects"].attrs["objects"] == [record] and store.step_is_complete("objects")
+    masks, poses = np.asarray(store.root["objects"]["0"]["mask"][...]), np.asarray(store.root["objects"]["0"]["poses"][...])
+    assert masks.shape == (gt.num_frames, *store.frame_size) and poses.shape == (gt.num_frames, 4, 4)
+    best = record["best_frame"]
+    assert np.allclose(poses[best][:3, :3], np.eye(3)) and np.isfinite(poses[best]).all()  # translation(centroid)
+    truth = gt.object_mask(k)
+    visible = truth.reshape(len(truth), -1).sum(axis=1) >= 20
+    iou = np.nan_to_num(masks_iou(masks, truth))
+    assert iou[visible].mean() >= 0.1  # measured 0.12: the 96x128 depth gives the brick a model of ~40 voxels (README)
     first = json.loads((out / "timings.json").read_text())
     assert not any(t.get("cached") for t in first.values())
 
-    again = run_cli("run", tiny_capture / "scan.r3d", "--out", out)
+    again = run_cli("run", tiny_capture / "scan.r3d", "--out", out, "--until", "tracking")
     assert again.returncode == 0, again.stderr
     second = json.loads((out / "timings.json").read_text())
     steps = [k for k in second if k not in ("ingest", "total")]
-    assert all(second[k]["cached"] for k in steps) and len(steps) == 8
+    assert all(second[k]["cached"] for k in steps) and len(steps) == 9
 
-    late = run_cli("run", tiny_capture / "scan.r3d", "--out", out, "--set", "best_frame.iou_threshold=0.6")
+    late = run_cli("run", tiny_capture / "scan.r3d", "--out", out, "--until", "tracking", "--set", "best_frame.iou_threshold=0.6")
     assert late.returncode == 0, late.stderr
     third = json.loads((out / "timings.json").read_text())
-    assert [k for k in steps if not third[k]["cached"]] == ["best_frames"]  # only the step after the change
+    assert [k for k in steps if not third[k]["cached"]] == ["best_frames", "objects"]  # only the steps after the change
 
 
 def test_unknown_stage_is_a_one_line_error(tmp_path, small_r3d):
