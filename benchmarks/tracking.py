@@ -4,7 +4,8 @@ For every scan folder (holding scan.r3d and gt.zarr) this runs `pickscan run sca
 fresh process (discovery steps come from the cache when the run folder already holds them), then compares
 every surviving object's masks with the ground truth and prints the figures of issue 5:
 
-* each surviving object is matched to the true object whose interactions overlap its interactions most;
+* each surviving object is matched to the true object it follows: the one under most of its mask at its best
+  frame (its seed), else the one whose handled spans overlap its interactions most;
 * mean mask IoU over the true interaction frames of that object, and over all frames where it is visible
   (at least 100 true pixels, the reference's minimum blob at 192x256); frames where it is visible and the
   mask is empty count as 0;
@@ -43,12 +44,18 @@ def run_scan(scan_dir: Path, out: Path, extra: list[str]) -> dict:
     return {"rc": done.returncode, "stderr": done.stderr[-2000:], "seconds": time.perf_counter() - started}
 
 
-def match_object(record: dict, interactions: dict[int, tuple[int, int]], truth: np.ndarray) -> int | None:
-    """The true object whose handled spans overlap the object's interaction spans most (None: no overlap)."""
+def match_object(record: dict, mask: zarr.Array, interactions: dict[int, tuple[int, int]], gt: GroundTruth) -> int | None:
+    """The true object the track follows: the one covering most of its mask at its best frame (the seed),
+    else the one whose handled spans overlap its interactions most; None when neither finds one."""
+    f = record["best_frame"]
+    labels = np.asarray(gt.instance[f])[np.asarray(mask[f])]
+    labels = labels[(labels > 0) & (labels != GroundTruth.ARM_ID)]
+    if labels.size:
+        return int(np.bincount(labels).argmax()) - 1
     overlap: dict[int, int] = {}
     for i in record["interaction_ids"]:
         s, e = interactions[i]
-        for k, a, b in truth.tolist():
+        for k, a, b in gt.interactions.tolist():
             overlap[k] = overlap.get(k, 0) + max(0, min(e, b) - max(s, a) + 1)
     if not overlap or max(overlap.values()) == 0:
         return None
@@ -99,7 +106,7 @@ def evaluate(scan_dir: Path, run_dir: Path) -> dict:
     for r in records:
         if r["suppressed"]:
             continue
-        k = match_object(r, interactions, gt.interactions)
+        k = match_object(r, store["objects"][str(r["id"])]["mask"], interactions, gt)
         fps = stats[r["id"]].get("frames_per_s")
         cpu_fps = stats[r["id"]].get("frames_per_cpu_s")
         if k is None:

@@ -825,6 +825,23 @@ def suppress_objects_task(store_path: str, seeds: list[dict], tracked: list[dict
     return StoreRef(store=store_path, group=OBJECTS_GROUP, fingerprint=fingerprint)
 
 
+def _reframed(other: np.ndarray, own: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """A duplicate's poses at ``frames`` expressed for the survivor's object frame (each object's frame has its
+    own origin): ``other[t] @ inv(other[c]) @ own[c]`` with c the frame nearest ``frames`` where both poses are
+    known; NaN when there is none.
+
+    Args:
+        other: (T,4,4) the duplicate's object-to-world poses.
+        own: (T,4,4) the survivor's.
+        frames: the frames to convert.
+    """
+    both = np.flatnonzero(np.isfinite(other[:, 0, 0]) & np.isfinite(own[:, 0, 0]))
+    if not both.size or not frames.size:
+        return np.full((len(frames), 4, 4), np.nan)
+    c = both[np.argmin(np.minimum(np.abs(both - frames.min()), np.abs(both - frames.max())))]
+    return other[frames] @ (invert_rigid(other[c]) @ own[c])
+
+
 def _take_over(store: ScanStore, group, survivor: int, members: list[dict]) -> None:
     """Rewrite the survivor's masks and poses in the frames a merged duplicate is responsible for."""
     T = store.num_frames
@@ -836,7 +853,7 @@ def _take_over(store: ScanStore, group, survivor: int, members: list[dict]) -> N
             continue
         src = group[str(m["id"])]
         frames = np.flatnonzero(owner == m["id"])
-        poses[frames] = np.asarray(src["poses"][...])[frames]
+        poses[frames] = _reframed(np.asarray(src["poses"][...]), poses, frames)
         for a, b in store.frame_ranges():
             mine = frames[(frames >= a) & (frames < b)]
             if mine.size:

@@ -161,3 +161,19 @@ def test_tracks_an_object_lifted_put_down_and_left_out_of_view():
     assert np.allclose(poses[BEST][:3, :3], np.eye(3)) and np.abs(poses[BEST][:3, 3] - centroid).max() < 2e-3
     lifted = poses[END][:3, 3] - poses[START][:3, 3]
     assert lifted == pytest.approx([0.0, -0.15, 0.0], abs=0.01)  # tracked through the interaction (measured -0.154)
+
+
+def test_a_duplicates_poses_are_reexpressed_in_the_survivors_object_frame():
+    from pickscan_tasks.tracking import _reframed
+
+    def translation(x: float) -> np.ndarray:
+        m = np.eye(4)
+        m[0, 3] = x
+        return m
+
+    # one object; the survivor's frame origin sits 2 cm beside the duplicate's; it moves +1 m at frame 3
+    own = np.stack([translation(0.02)] * 3 + [np.full((4, 4), np.nan)] * 2)
+    other = np.stack([translation(0.0)] * 3 + [translation(1.0)] * 2)
+    out = _reframed(other, own, np.array([3, 4]))
+    assert np.allclose(out[:, 0, 3], 1.02)  # the survivor's origin moved with the object
+    assert np.isnan(_reframed(other, np.full_like(own, np.nan), np.array([3]))).all()  # no common frame: unknown
