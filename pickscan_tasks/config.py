@@ -202,6 +202,86 @@ class BestFrameParams(Section):
     """Consecutive candidate masks with IoU above this are stable (reference: 0.75)."""
 
 
+class ReconstructionParams(Section):
+    """Per-object 3D reconstruction: frame selection, masked RGB-D, frame-to-model ICP, pose graph, TSDF fusion."""
+
+    interaction_stride: int = Field(2, ge=1)
+    """Every this-many-th frame of the object's span (first to last handled frame) is tracked and fused; 2 halves the
+    cost at 60 fps and neighbouring frames add almost no new view (our choice, measured on the benchmark)."""
+
+    rest_stride: int = Field(15, ge=1)
+    """Frames outside the span where the object rests are taken every this many frames; the camera moves while
+    the object stands still, so they add views of it (the research code fuses only the interaction)."""
+
+    max_rest_frames: int = Field(40, ge=0)
+    """At most this many resting frames per object (evenly spread over the candidates), bounding the cost."""
+
+    min_mask_fraction: float = Field(100 / REFERENCE_IMAGE_AREA, ge=0, lt=1)
+    """A frame whose fusable object mask covers less than this fraction of the image is skipped (100 px at
+    192x256, the candidate blob minimum of discovery)."""
+
+    mask_erosion_px: int = Field(1, ge=0)
+    """The object mask is eroded by this many pixels: its rim holds mixed depth of object and background."""
+
+    arm_dilation_px: int = Field(2, ge=0)
+    """The arm mask is dilated by this many pixels before its pixels are removed: arm pixels are never fused,
+    and the fringe of a finger is as much arm as object."""
+
+    depth_trunc_m: float = Field(2.0, gt=0)
+    """Pixels deeper than this are not used (a held object is within arm's length)."""
+
+    icp_method: Literal["point_to_plane", "colored"] = "point_to_plane"
+    """Frame-to-model registration: Open3D tensor point-to-plane ICP, or coloured ICP (geometry + photometric)."""
+
+    icp_max_correspondence_m: float = Field(0.01, gt=0)
+    """ICP correspondence distance: the start pose (the tracker's) is within about a centimetre."""
+
+    icp_iterations: int = Field(20, ge=1)
+    """ICP iterations per frame."""
+
+    icp_robust_m: float = Field(0.004, gt=0)
+    """Tukey threshold of the ICP residual, metres (a few times the depth noise at half a metre)."""
+
+    min_fitness: float = Field(0.5, ge=0, le=1)
+    """A frame whose ICP matches less than this fraction of its points to the model is lost: it is not fused and
+    keeps the tracker's pose (corrected like its neighbours)."""
+
+    model_voxel_m: float = Field(0.003, gt=0)
+    """Voxel of the tracking model (the registered keyframe points) and of the frames' points registered to it."""
+
+    keyframe_interval: int = Field(6, ge=1)
+    """Every this-many-th tracked frame becomes a keyframe: it joins the model and the pose graph."""
+
+    loop_angle_deg: float = Field(30.0, gt=0, le=180)
+    """Keyframes that are not neighbours but look at the object from directions within this angle get a loop
+    closure edge (if their registration succeeds)."""
+
+    max_loops_per_keyframe: int = Field(3, ge=0)
+    """At most this many loop closure candidates per keyframe (the closest in viewing direction)."""
+
+    tracker_prior_weight: float = Field(0.1, ge=0)
+    """Weight of the tracker's keyframe poses in the pose graph, as a fraction of the mean odometry edge's
+    information (0: the tracker's poses only start ICP); they keep frame-to-model tracking from drifting."""
+
+    voxel_m: float = Field(0.002, gt=0)
+    """TSDF voxel size in the object frame (2 mm: YCB objects are 4-25 cm; the depth noise is about 1-2 mm)."""
+
+    trunc_voxels: float = Field(4.0, gt=0)
+    """TSDF truncation distance in voxels."""
+
+    weight_threshold: float = Field(3.0, ge=0)
+    """Voxels fused from fewer frames than this do not produce surface: one frame's flying pixels never form a
+    mesh, while a surface seen by a few frames does."""
+
+    hole_size_m: float = Field(0.01, ge=0)
+    """Holes of the mesh smaller than this are closed (Open3D ``fill_holes``): sharp corners and edges seen by
+    few frames stay below the weight threshold and leave pinholes; larger holes are parts never seen."""
+
+    min_component_fraction: float = Field(0.0, ge=0, le=1)
+    """Mesh cleanup keeps the largest connected component and also any other with at least this fraction of
+    its triangles (0: largest only, so table and hand fragments go)."""
+
+
 class PickScanConfig(Section):
     """Every parameter of a run, by stage."""
 
@@ -231,6 +311,9 @@ class PickScanConfig(Section):
 
     best_frame: BestFrameParams = BestFrameParams()
     """Best-frame selection."""
+
+    reconstruction: ReconstructionParams = ReconstructionParams()
+    """Per-object reconstruction and pose refinement."""
 
 
 class ConfigError(ValueError):

@@ -51,3 +51,108 @@ def trajectory_errors(poses: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray,
     rel = np.einsum("nji,njk->nik", truth[:, :3, :3], poses[:, :3, :3])
     dr = np.degrees(np.linalg.norm(Rotation.from_matrix(rel).as_rotvec(), axis=1))
     return dt, dr
+
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int = 10_000, seed: int = 0) -> np.ndarray:
+    """(count,3) points drawn uniformly by area from a triangle mesh's surface (seeded, reproducible).
+
+    Args:
+        vertices: (V,3) metres.
+        faces: (F,3) vertex indices.
+    """
+    tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    rng = np.random.default_rng(seed)
+    which = rng.choice(len(tri), size=count, p=area / area.sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    flip = r1 + r2 > 1  # fold the unit square onto the triangle so that the density stays uniform
+    r1[flip], r2[flip] = 1 - r1[flip], 1 - r2[flip]
+    t = tri[which]
+    return t[:, 0] + r1[:, None] * (t[:, 1] - t[:, 0]) + r2[:, None] * (t[:, 2] - t[:, 0])
+
+
+def nearest_distances(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """(N,) distance from each of ``points`` (N,3) to its nearest neighbour in ``reference`` (M,3)."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(reference).query(points, workers=-1)[0]
+
+
+def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Two-way mean chamfer distance, unsquared, in the points' unit: the mean of the two one-way mean
+    nearest-neighbour distances (a to b and b to a), so both a missing part and a spurious part count."""
+    return 0.5 * float(nearest_distances(a, b).mean() + nearest_distances(b, a).mean())
+
+
+def f_score(predicted: np.ndarray, truth: np.ndarray, threshold: float) -> float:
+    """F-score at ``threshold``: harmonic mean of precision (fraction of predicted points within ``threshold`` of
+    the truth) and recall (fraction of true points within ``threshold`` of the prediction)."""
+    precision = float((nearest_distances(predicted, truth) <= threshold).mean())
+    recall = float((nearest_distances(truth, predicted) <= threshold).mean())
+    return 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+
+
+def refine_alignment(source: np.ndarray, target: np.ndarray, init: np.ndarray, max_distance: float, iterations: int = 50) -> np.ndarray:
+    """Point-to-point ICP (closed-form Kabsch per iteration) of ``source`` (N,3) to ``target`` (M,3) from ``init``.
+
+    Returns:
+        (4,4) transform mapping source points onto the target.
+    """
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(target)
+    T = np.asarray(init, np.float64).copy()
+    for _ in range(iterations):
+        moved = source @ T[:3, :3].T + T[:3, 3]
+        dist, idx = tree.query(moved, distance_upper_bound=max_distance, workers=-1)
+        ok = np.isfinite(dist)
+        if ok.sum() < 3:
+            break
+        p, q = moved[ok], target[idx[ok]]
+        pc, qc = p.mean(axis=0), q.mean(axis=0)
+        u, _, vt = np.linalg.svd((p - pc).T @ (q - qc))
+        d = np.sign(np.linalg.det(vt.T @ u.T))
+        R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+        step = np.eye(4)
+        step[:3, :3], step[:3, 3] = R, qc - R @ pc
+        T = step @ T
+        if np.linalg.norm(step[:3, 3]) < 1e-7 and np.abs(R - np.eye(3)).max() < 1e-9:
+            break
+    return T
+
+
+def mesh_accuracy(vertices: np.ndarray, faces: np.ndarray, true_vertices: np.ndarray, true_faces: np.ndarray, init: np.ndarray, *, samples: int = 10_000, seed: int = 0, icp_max_m: float = 0.01, f_threshold_m: float = 0.005) -> dict:
+    """Chamfer distance and F-score of a reconstructed mesh against the true one.
+
+    Both meshes are sampled (``samples`` seeded points each); the reconstruction's samples are moved into the
+    true mesh's frame by ``init`` (from the estimated pose), refined by point-to-point ICP.
+
+    Returns:
+        ``{"chamfer_m", "f_score", "alignment"}`` with the (4,4) reconstruction-to-truth transform.
+    """
+    est = sample_surface(vertices, faces, samples, seed)
+    truth = sample_surface(true_vertices, true_faces, samples, seed + 1)
+    T = refine_alignment(est, truth, init, icp_max_m)
+    moved = est @ T[:3, :3].T + T[:3, 3]
+    return {"chamfer_m": chamfer_distance(moved, truth), "f_score": f_score(moved, truth, f_threshold_m), "alignment": T}
+
+
+def object_pose_errors(poses: np.ndarray, true_mesh_poses: np.ndarray, alignment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame (translation error m, rotation error deg) of estimated object-to-world poses after the one fixed
+    alignment of the estimate's object frame to the true mesh frame.
+
+    Args:
+        poses: (T,4,4) estimated object-to-world, NaN where unknown.
+        true_mesh_poses: (T,4,4) true mesh-to-world.
+        alignment: (4,4) object frame -> mesh frame (``mesh_accuracy``'s ``alignment``).
+
+    Returns:
+        Both (T,) with NaN where either pose is unknown; the translation error is that of the object frame's
+        origin (the object's centroid), so it does not depend on where the mesh's modeller put its origin.
+    """
+    truth = true_mesh_poses @ alignment
+    known = np.isfinite(poses).all(axis=(1, 2)) & np.isfinite(truth).all(axis=(1, 2))
+    dt, dr = np.full(len(poses), np.nan), np.full(len(poses), np.nan)
+    if known.any():
+        dt[known], dr[known] = trajectory_errors(poses[known], truth[known])
+    return dt, dr

@@ -1,0 +1,113 @@
+"""The reconstruction stage: every object of the ``objects`` group reconstructed by its own task, in parallel.
+
+Threads by default (Prefect's ``ThreadPoolTaskRunner``, one per core); ``runner="dask"`` runs the tasks on a
+Dask cluster through prefect-dask: a ``LocalCluster`` of one single-threaded worker process per core, or
+the existing cluster at ``dask_address``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from prefect import flow, unmapped
+from prefect.task_runners import ThreadPoolTaskRunner
+
+from pickscan_tasks.common import StoreRef, step_fingerprint
+from pickscan_tasks.config import ReconstructionParams
+from pickscan_tasks.reconstruction import object_records, reconstruct_object_task
+from storage.errors import ScanInputError
+from storage.store import ScanStore
+
+RUNNERS = ("threads", "dask")
+RECONSTRUCTION_GROUP = "reconstruction"
+
+
+def make_task_runner(runner: str = "threads", dask_address: str | None = None, workers: int | None = None):
+    """The Prefect task runner for ``runner`` (``threads`` or ``dask``); ``dask_address`` (``tcp://HOST:PORT``)
+    selects an existing Dask scheduler instead of a new LocalCluster of ``workers`` processes (default: cores)."""
+    from storage.capture import default_workers
+
+    workers = workers or default_workers()
+    if runner == "threads":
+        if dask_address:
+            raise ScanInputError("--dask-address", "needs --runner dask")
+        return ThreadPoolTaskRunner(max_workers=workers)
+    if runner != "dask":
+        raise ScanInputError("--runner", f"{runner!r} is not one of {', '.join(RUNNERS)}")
+    from prefect_dask import DaskTaskRunner
+
+    if dask_address:
+        return DaskTaskRunner(address=dask_address)
+    # One thread per worker process: the work is Open3D and numpy, which gain more from processes than threads;
+    # OpenMP inside each worker is limited to one thread so that two workers do not fight over two cores.
+    return DaskTaskRunner(
+        cluster_class="distributed.LocalCluster",
+        cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None, "env": {"OMP_NUM_THREADS": "1"}},
+    )
+
+
+def object_fingerprint(objects_ref: StoreRef, object_id: str, run_dir: str, params: ReconstructionParams) -> str:
+    """Fingerprint of one object's reconstruction: the tracking output, the object, the run folder, the parameters."""
+    return step_fingerprint(f"{RECONSTRUCTION_GROUP}/objects/{object_id}", objects_ref.fingerprint, object_id, run_dir, params)
+
+
+def _is_current(store: ScanStore, run_dir: Path, object_id: str, fingerprint: str) -> bool:
+    """The object's group is complete from these inputs and its exports are on disk (else its cache is refreshed)."""
+    exports = run_dir / "objects" / object_id
+    return store.step_is_complete(f"{RECONSTRUCTION_GROUP}/objects/{object_id}", fingerprint) and (exports / "poses.txt").is_file() and (exports / "bundlesdf" / "cam_K.txt").is_file()
+
+
+@flow(name="reconstruct-objects", flow_run_name="reconstruct {object_ids}")
+def reconstruct_flow(objects_ref: StoreRef, run_dir: str, object_ids: list[str], params: ReconstructionParams = ReconstructionParams()) -> list[StoreRef]:
+    """Map :func:`reconstruct_object_task` over ``object_ids`` (the task runner is set by the caller)."""
+    store = ScanStore.open(Path(objects_ref.store), mode="r")
+    fingerprints = {i: object_fingerprint(objects_ref, i, run_dir, params) for i in object_ids}
+    stale = [i for i in object_ids if not _is_current(store, Path(run_dir), i, fingerprints[i])]
+    current = [i for i in object_ids if i not in stale]
+    futures = []  # pydantic models iterate over their fields: everything but the ids is unmapped
+    for ids, refresh in ((stale, True), (current, False)):
+        if ids:
+            futures += reconstruct_object_task.with_options(refresh_cache=refresh).map(unmapped(objects_ref), ids, unmapped(run_dir), unmapped(params), [fingerprints[i] for i in ids])
+    by_id = dict(zip(stale + current, [f.result() for f in futures]))
+    return [by_id[i] for i in object_ids]
+
+
+def reconstruct_objects(
+    store_path: Path,
+    run_dir: Path,
+    object_ids: list[str] | None = None,
+    params: ReconstructionParams = ReconstructionParams(),
+    runner: str = "threads",
+    dask_address: str | None = None,
+) -> list[StoreRef]:
+    """Reconstruct the objects of a store's ``objects`` group (the entry point for ``process_scan``).
+
+    Reads ``input/rgb``, ``input/depth``, ``input/K``, ``poses/refined`` (``input/poses`` if absent),
+    ``arm/mask`` (optional), ``objects/<id>/mask``, ``objects/<id>/poses`` and the ``objects`` group's records
+    (``start``, ``end``, ``best_frame``, ``suppressed``). Writes ``reconstruction/objects/<id>/poses`` (refined
+    object-to-world) with statistics as attributes, the ``reconstruction`` group's attribute ``objects`` (the
+    ids) with ``complete: true`` last, and ``run_dir/objects/<id>/`` (mesh.ply, mesh.glb, poses.txt, bundlesdf/).
+
+    Args:
+        object_ids: objects to reconstruct; default every object that is not suppressed.
+        runner: ``threads`` or ``dask``; dask_address: an existing Dask scheduler (``tcp://HOST:PORT``).
+
+    Returns:
+        One reference per object, in the order of ``object_ids``.
+    """
+    store = ScanStore.open(Path(store_path))
+    records = object_records(store)
+    if object_ids is None:
+        object_ids = [str(r["id"]) for r in records if not r.get("suppressed")]
+    known = {str(r["id"]) for r in records}
+    unknown = [i for i in object_ids if i not in known]
+    if unknown:
+        raise ScanInputError(store.path, f"no object {unknown[0]} in the `objects` group")
+    objects_ref = StoreRef(store=str(store_path), group="objects", fingerprint=store.root["objects"].attrs["input_fingerprint"])
+    group = store.root.require_group(RECONSTRUCTION_GROUP)
+    group.attrs.update({"step": RECONSTRUCTION_GROUP, "complete": False})
+    task_runner = make_task_runner(runner, dask_address)
+    refs = reconstruct_flow.with_options(task_runner=task_runner)(objects_ref, str(run_dir), list(object_ids), params)
+    group.attrs.update({"objects": list(object_ids), "runner": runner})
+    group.attrs["complete"] = True
+    return refs
