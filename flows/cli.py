@@ -116,13 +116,15 @@ def run(
     out: Annotated[Path, typer.Option("--out", "-o", help="Run folder: scan.zarr, params.yaml, timings.json, discovery.json.")],
     config: ConfigOpt = None,
     set_: SetOpt = [],
-    until: Annotated[str, typer.Option(help="Last stage to run: discovery.")] = "discovery",
+    until: Annotated[str, typer.Option(help="Last stage to run: discovery, or reconstruction (needs the store's `objects` group).")] = "discovery",
+    runner: Annotated[str, typer.Option(help="Task runner of the per-object reconstruction: threads or dask.")] = "threads",
+    dask_address: Annotated[Optional[str], typer.Option(help="Existing Dask scheduler for --runner dask, tcp://HOST:PORT (default: a LocalCluster).")] = None,
 ) -> None:
     """Process a capture: discover the handled objects (every step a cached Prefect task)."""
     cfg = _load(config, set_)
     from flows.process_scan import process_scan
 
-    discovery = _run_guarded(process_scan, scan, out, cfg, until)
+    discovery = _run_guarded(process_scan, scan, out, cfg, until, runner, dask_address)
     _print_discovery(out, discovery)
 
 

@@ -12,6 +12,7 @@ from prefect import flow
 from prefect.artifacts import create_table_artifact
 
 from flows.ingest import ingest_flow
+from flows.reconstruct import make_task_runner, reconstruct_objects
 from pickscan_tasks.arm import arm_task
 from pickscan_tasks.candidates import candidates_task
 from pickscan_tasks.common import StoreRef, step_fingerprint
@@ -25,7 +26,7 @@ from storage.errors import ScanInputError
 from storage.readers import detect_layout
 from storage.store import INPUT_GROUP, ScanStore
 
-STAGES = ("discovery",)
+STAGES = ("discovery", "reconstruction")
 
 
 class _Steps:
@@ -62,20 +63,25 @@ def _input_ref(scan: Path, store_path: Path, config: PickScanConfig) -> StoreRef
 
 
 @flow(name="process-scan", flow_run_name="process {scan}")
-def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanConfig(), until: str = "discovery") -> dict:
-    """Process one capture into ``run_dir``: ``scan.zarr``, ``params.yaml``, ``timings.json``, ``discovery.json``.
+def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanConfig(), until: str = "discovery", runner: str = "threads", dask_address: str | None = None) -> dict:
+    """Process one capture into ``run_dir``: ``scan.zarr``, ``params.yaml``, ``timings.json``, ``discovery.json``
+    (and with ``until="reconstruction"`` ``objects/<id>/``).
 
     Args:
         scan: a ``.r3d``, a folder of a supported layout, or an existing scan store.
         run_dir: the run's output folder (created).
         config: every parameter; saved resolved as ``params.yaml``.
-        until: the last stage to run (``discovery``).
+        until: the last stage to run (``discovery`` or ``reconstruction``). Reconstruction needs the store's
+            ``objects`` group (the tracking stage's output, issue 5, not part of this flow yet).
+        runner: task runner of the per-object reconstruction (``threads`` or ``dask``).
+        dask_address: an existing Dask scheduler (``tcp://HOST:PORT``) for ``runner="dask"``.
 
     Returns:
         The content of ``discovery.json``.
     """
     if until not in STAGES:
         raise ScanInputError("--until", f"stage {until!r} is not available yet; choose one of {', '.join(STAGES)}")
+    make_task_runner(runner, dask_address)  # bad runner options fail before any work
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     dump_config(config, run_dir / "params.yaml")
@@ -104,6 +110,10 @@ def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanCon
         ],
     }
     (run_dir / "discovery.json").write_text(json.dumps(discovery, indent=2) + "\n")
+    if until == "reconstruction":
+        started_reconstruction = time.perf_counter()
+        reconstruct_objects(store_path, run_dir, None, c.reconstruction, runner, dask_address)
+        step.timings["reconstruction"] = {"seconds": round(time.perf_counter() - started_reconstruction, 3), "frames": store.num_frames}
     step.timings["total"] = {"seconds": round(time.perf_counter() - started, 3), "frames": store.num_frames}
     (run_dir / "timings.json").write_text(json.dumps(step.timings, indent=2) + "\n")
     key = re.sub(r"[^a-z0-9-]+", "-", f"discovery-{Path(scan).stem}".lower()).strip("-")

@@ -79,6 +79,7 @@ def reconstruct_objects(
     params: ReconstructionParams = ReconstructionParams(),
     runner: str = "threads",
     dask_address: str | None = None,
+    workers: int | None = None,
 ) -> list[StoreRef]:
     """Reconstruct the objects of a store's ``objects`` group (the entry point for ``process_scan``).
 
@@ -91,6 +92,7 @@ def reconstruct_objects(
     Args:
         object_ids: objects to reconstruct; default every object that is not suppressed.
         runner: ``threads`` or ``dask``; dask_address: an existing Dask scheduler (``tcp://HOST:PORT``).
+        workers: threads, or LocalCluster worker processes (default: one per core).
 
     Returns:
         One reference per object, in the order of ``object_ids``.
@@ -106,7 +108,7 @@ def reconstruct_objects(
     objects_ref = StoreRef(store=str(store_path), group="objects", fingerprint=store.root["objects"].attrs["input_fingerprint"])
     group = store.root.require_group(RECONSTRUCTION_GROUP)
     group.attrs.update({"step": RECONSTRUCTION_GROUP, "complete": False})
-    task_runner = make_task_runner(runner, dask_address)
+    task_runner = make_task_runner(runner, dask_address, workers)
     refs = reconstruct_flow.with_options(task_runner=task_runner)(objects_ref, str(run_dir), list(object_ids), params)
     group.attrs.update({"objects": list(object_ids), "runner": runner})
     group.attrs["complete"] = True

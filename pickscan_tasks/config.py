@@ -243,20 +243,20 @@ class ReconstructionParams(Section):
     """Tukey threshold of the ICP residual, metres (a few times the depth noise at half a metre)."""
 
     min_fitness: float = Field(0.5, ge=0, le=1)
-    """A frame whose ICP matches less than this fraction of its points to the model is lost: it is not fused and
-    keeps the tracker's pose (corrected like its neighbours)."""
+    """A frame whose ICP matches less than this fraction of its points to the model mostly shows a side the
+    model lacks: it keeps the tracker's pose (corrected by the last registration) and is fused with it."""
 
     model_voxel_m: float = Field(0.003, gt=0)
     """Voxel of the tracking model (the registered keyframe points) and of the frames' points registered to it."""
 
-    keyframe_interval: int = Field(6, ge=1)
+    keyframe_interval: int = Field(10, ge=1)
     """Every this-many-th tracked frame becomes a keyframe: it joins the model and the pose graph."""
 
     loop_angle_deg: float = Field(30.0, gt=0, le=180)
     """Keyframes that are not neighbours but look at the object from directions within this angle get a loop
     closure edge (if their registration succeeds)."""
 
-    max_loops_per_keyframe: int = Field(3, ge=0)
+    max_loops_per_keyframe: int = Field(1, ge=0)
     """At most this many loop closure candidates per keyframe (the closest in viewing direction)."""
 
     tracker_prior_weight: float = Field(0.1, ge=0)

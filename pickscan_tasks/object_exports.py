@@ -17,24 +17,28 @@ import cv2
 import numpy as np
 
 from storage.geometry import invert_rigid
-from storage.mesh_io import TexturedMesh, write_glb
 from storage.store import ScanStore
 
 
 def write_mesh_files(directory: Path, vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarray) -> None:
-    """``mesh.ply`` (Open3D, binary) and ``mesh.glb`` (glTF binary with a COLOR_0 attribute) in ``directory``.
+    """``mesh.ply`` (Open3D, binary) and ``mesh.glb`` (trimesh's glTF binary with vertex colours) in ``directory``.
+
+    The ``.glb`` is written by trimesh rather than :func:`storage.mesh_io.write_glb` (made for textures): trimesh
+    reads its own file's COLOR_0 back as vertex colours, and reads the other's as a plain material.
 
     Args:
         vertices: (V,3) metres; faces: (F,3) int; vertex_colors: (V,3) uint8 RGB.
     """
     import open3d as o3d
+    import trimesh
 
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)), o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
     mesh.vertex_colors = o3d.utility.Vector3dVector(np.asarray(vertex_colors, np.float64) / 255.0)
     mesh.compute_vertex_normals()
     if not o3d.io.write_triangle_mesh(str(directory / "mesh.ply"), mesh):
         raise OSError(f"{directory / 'mesh.ply'}: Open3D could not write the mesh")
-    write_glb(directory / "mesh.glb", TexturedMesh(vertices=vertices, faces=faces, vertex_colors=vertex_colors))
+    rgba = np.concatenate([np.asarray(vertex_colors, np.uint8), np.full((len(vertices), 1), 255, np.uint8)], axis=1)
+    trimesh.Trimesh(vertices, faces, vertex_colors=rgba, process=False).export(directory / "mesh.glb")
 
 
 def object_in_camera(T_wc: np.ndarray, T_wo: np.ndarray) -> np.ndarray:

@@ -189,7 +189,9 @@ class Track:
     Attributes:
         frames: (n,) frame indices in the order they were tracked.
         T_oc: (n,4,4) camera-to-object per tracked frame.
-        ok: (n,) bool, registration succeeded (fitness at least ``min_fitness``).
+        ok: (n,) bool, the frame has a pose and is fused.
+        registered: (n,) bool, its pose comes from registration to the model (fitness at least ``min_fitness``);
+            the other fused frames keep the corrected tracker pose.
         keyframes: positions (into ``frames``) of the keyframes.
         keyframe_clouds: camera-frame tensor clouds (with normals) of the keyframes.
     """
@@ -197,6 +199,7 @@ class Track:
     frames: np.ndarray
     T_oc: np.ndarray
     ok: np.ndarray
+    registered: np.ndarray
     keyframes: list[int]
     keyframe_clouds: list
 
@@ -226,6 +229,7 @@ def track_frames(order: list[int], read: Callable[[int], FrameData], K: np.ndarr
     model_points = np.zeros((0, 3))
     T_oc = np.full((len(order), 4, 4), np.nan)
     ok = np.zeros(len(order), bool)
+    refined = np.zeros(len(order), bool)
     keyframes: list[int] = []
     clouds: list = []
     correction = np.eye(4)
@@ -241,16 +245,20 @@ def track_frames(order: list[int], read: Callable[[int], FrameData], K: np.ndarr
             continue
         init = invert_rigid(init_T_wo) @ fr.T_wc
         cloud = point_cloud(points, colors, params.model_voxel_m)
-        if model is None:
-            T = init
-        else:
+        T, registered = init, model is None
+        if model is not None:
             T, fitness, _ = register(cloud, model, init, params)
-            if fitness < params.min_fitness:
-                T_oc[n] = init
-                continue
-        T_oc[n], ok[n] = T, True
+            registered = fitness >= params.min_fitness
+            if not registered:
+                # Mostly a side the model has not seen yet: keep the (corrected) tracker pose and fuse the frame,
+                # so that the model grows over the new side; without a tracker pose the frame is lost.
+                if not np.isfinite(fr.T_wo).all():
+                    T_oc[n] = init
+                    continue
+                T = init
+        T_oc[n], ok[n], refined[n] = T, True, registered
         last_T_wo = fr.T_wc @ invert_rigid(T)
-        if np.isfinite(fr.T_wo).all():
+        if registered and np.isfinite(fr.T_wo).all():
             correction = last_T_wo @ invert_rigid(fr.T_wo)
         if (int(ok.sum()) - 1) % params.keyframe_interval == 0:
             keyframes.append(n)
@@ -258,7 +266,7 @@ def track_frames(order: list[int], read: Callable[[int], FrameData], K: np.ndarr
             clouds.append(cloud)
             model_points = np.concatenate([model_points, np.asarray(cloud.points) @ T[:3, :3].T + T[:3, 3]])
             model = point_cloud(model_points, None, params.model_voxel_m, radius)
-    return Track(np.asarray(order, int), T_oc, ok, keyframes, clouds)
+    return Track(np.asarray(order, int), T_oc, ok, refined, keyframes, clouds)
 
 
 # ---------------------------------------------------------------------------------------------- pose graph
@@ -377,11 +385,15 @@ def integrate_frame(volume, frame: FrameData, mask: np.ndarray, T_oc: np.ndarray
     import open3d as o3d
     import open3d.core as o3c
 
+
     depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(np.where(mask, frame.depth, 0).astype(np.float32))))
     color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(frame.rgb.astype(np.float32) / 255.0)))
     intrinsic = o3c.Tensor(np.asarray(K, np.float64))
     extrinsic = o3c.Tensor(np.ascontiguousarray(invert_rigid(T_oc)))
-    blocks = volume.compute_unique_block_coordinates(depth, intrinsic, extrinsic, 1.0, params.depth_trunc_m, params.trunc_voxels)
+    try:
+        blocks = volume.compute_unique_block_coordinates(depth, intrinsic, extrinsic, 1.0, params.depth_trunc_m, params.trunc_voxels)
+    except RuntimeError:  # Open3D aborts on a frame whose (subsampled) pixels touch no block: nothing to fuse
+        return
     volume.integrate(blocks, depth, color, intrinsic, extrinsic, 1.0, params.depth_trunc_m, params.trunc_voxels)
 
 
@@ -476,6 +488,7 @@ def reconstruct_object(read: Callable[[int], FrameData], K: np.ndarray, span: tu
         "frames_span": int(len(inside)),
         "frames_resting": int(len(resting)),
         "frames_tracked": int(track.ok.sum()),
+        "frames_unregistered": int((track.ok & ~track.registered).sum()),
         "frames_lost": int((~track.ok).sum()),
         "keyframes": int(len(kf)),
         "loop_closures": int(sum(e.loop for e in edges)),

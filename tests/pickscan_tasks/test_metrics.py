@@ -1,0 +1,80 @@
+"""Convention pins of the reconstruction metrics: chamfer distance, F-score, alignment, pose errors, sampling."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from pickscan_tasks.metrics import chamfer_distance, f_score, mesh_accuracy, object_pose_errors, sample_surface
+
+
+def sphere(radius: float):
+    mesh = trimesh.creation.icosphere(subdivisions=5, radius=radius)
+    return np.asarray(mesh.vertices), np.asarray(mesh.faces)
+
+
+def test_chamfer_is_the_mean_of_the_two_one_way_means_unsquared():
+    a = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    b = np.array([[0.0, 0, 0.5]])
+    # a -> b: 0.5 and sqrt(1.25); b -> a: 0.5
+    expected = 0.5 * ((0.5 + np.sqrt(1.25)) / 2 + 0.5)
+    assert np.isclose(chamfer_distance(a, b), expected)
+    assert np.isclose(chamfer_distance(b, a), expected)
+
+
+def test_concentric_spheres_are_their_radius_difference_apart():
+    inner = sample_surface(*sphere(0.10), 10_000, seed=0)
+    outer = sample_surface(*sphere(0.12), 10_000, seed=1)
+    assert abs(chamfer_distance(inner, outer) - 0.02) < 5e-4  # nearest samples are a little farther than 2 cm
+    assert f_score(inner, sample_surface(*sphere(0.102), 10_000, seed=1), 0.005) > 0.99
+    assert f_score(inner, outer, 0.005) == 0.0
+
+
+def test_f_score_is_the_harmonic_mean_of_precision_and_recall():
+    truth = np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    predicted = np.array([[0.0, 0, 0.001], [5.0, 0, 0], [6.0, 0, 0], [7.0, 0, 0]])
+    # precision 1/4 (one predicted point near the truth), recall 1/2 (one true point covered)
+    assert np.isclose(f_score(predicted, truth, 0.005), 2 * 0.25 * 0.5 / 0.75)
+
+
+def test_a_shifted_unit_cube_aligned_by_its_pose_has_no_error():
+    cube = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    shifted = np.asarray(cube.vertices) + [0.3, -0.2, 0.1]
+    init = np.eye(4)
+    init[:3, 3] = [-0.3, 0.2, -0.1]  # the estimated pose: reconstruction frame -> truth frame
+    exact = mesh_accuracy(shifted, np.asarray(cube.faces), np.asarray(cube.vertices), np.asarray(cube.faces), init, icp_max_m=0.05, f_threshold_m=0.05)
+    # what is left is the sampling floor: two sample sets of the same cube (about 2.4 cm apart at 10 000 samples)
+    floor = chamfer_distance(sample_surface(np.asarray(cube.vertices), np.asarray(cube.faces), 10_000, 0), sample_surface(np.asarray(cube.vertices), np.asarray(cube.faces), 10_000, 1))
+    assert abs(exact["chamfer_m"] - floor) < 1e-3 and exact["f_score"] > 0.99
+    np.testing.assert_allclose(exact["alignment"], init, atol=5e-3)  # 5 mm on a 1 m cube sampled 2.4 cm apart
+    # a start 2 cm off is refined by ICP to the same alignment
+    off = init.copy()
+    off[0, 3] += 0.02
+    refined = mesh_accuracy(shifted, np.asarray(cube.faces), np.asarray(cube.vertices), np.asarray(cube.faces), off, icp_max_m=0.05, f_threshold_m=0.05)
+    np.testing.assert_allclose(refined["alignment"][:3, 3], init[:3, 3], atol=5e-3)
+
+
+def test_pose_errors_after_the_fixed_alignment():
+    alignment = np.eye(4)
+    alignment[:3, 3] = [0.0, 0.0, 0.05]  # object frame origin 5 cm above the mesh origin
+    truth = np.tile(np.eye(4), (3, 1, 1))
+    truth[:, :3, 3] = [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]
+    est = truth @ alignment
+    est[1] = est[1] @ np.block([[Rotation.from_euler("z", 2, degrees=True).as_matrix(), np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]])
+    est[1, :3, 3] += [0.01, 0, 0]
+    est[2] = np.nan
+    dt, dr = object_pose_errors(est, truth, alignment)
+    np.testing.assert_allclose(dt[:2], [0.0, 0.01], atol=1e-12)
+    np.testing.assert_allclose(dr[:2], [0.0, 2.0], atol=1e-9)
+    assert np.isnan(dt[2]) and np.isnan(dr[2])
+
+
+def test_surface_samples_follow_area_and_lie_on_the_mesh():
+    # two triangles in z = 0: area 0.5 (x <= 1) and area 1.5 (x >= 1), so 3 in 4 samples have x > 1
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0], [4, 0, 0], [1, 1, 0]], float)
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    points = sample_surface(vertices, faces, 20_000, seed=0)
+    assert np.all(points[:, 2] == 0)
+    assert abs((points[:, 0] > 1).mean() - 0.75) < 0.02
+    np.testing.assert_array_equal(points, sample_surface(vertices, faces, 20_000, seed=0))  # seeded
