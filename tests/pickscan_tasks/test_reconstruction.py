@@ -194,7 +194,7 @@ def test_loop_candidates_pair_keyframes_looking_alike_but_not_neighbours():
 
 def test_keyframe_corrections_propagate_to_the_frames_tracked_after_them():
     T = np.tile(np.eye(4), (4, 1, 1))
-    track = Track(frames=np.arange(4), T_oc=T, ok=np.ones(4, bool), keyframes=[0, 2], keyframe_clouds=[])
+    track = Track(frames=np.arange(4), T_oc=T, ok=np.ones(4, bool), registered=np.ones(4, bool), keyframes=[0, 2], keyframe_clouds=[])
     moved = np.tile(np.eye(4), (2, 1, 1))
     moved[1, 0, 3] = 0.01
     out = propagate_keyframe_corrections(track, moved)
