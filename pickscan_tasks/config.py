@@ -246,6 +246,14 @@ class ReconstructionParams(Section):
     """A frame whose ICP matches less than this fraction of its points to the model mostly shows a side the
     model lacks: it keeps the tracker's pose (corrected by the last registration) and is fused with it."""
 
+    max_correction_deg: float = Field(5.0, gt=0)
+    """A registration that turns the object more than this from the tracker's pose is rejected (the frame keeps
+    the tracker's pose): ICP slides along symmetric or half-hidden objects (measured: a foam brick held in the
+    hand ran 20 degrees off in 10 frames without this bound)."""
+
+    max_correction_m: float = Field(0.01, gt=0)
+    """Likewise for the object origin's shift from the tracker's pose (the tracker is within about a centimetre)."""
+
     model_voxel_m: float = Field(0.003, gt=0)
     """Voxel of the tracking model (the registered keyframe points) and of the frames' points registered to it."""
 

@@ -204,6 +204,17 @@ class Track:
     keyframe_clouds: list
 
 
+def within_tracker_bounds(T_oc: np.ndarray, frame: FrameData, params: ReconstructionParams) -> bool:
+    """Whether camera-to-object ``T_oc`` puts the object within ``max_correction_deg`` and ``max_correction_m``
+    of the tracker's pose (true when the tracker has none): ICP that slides along a symmetric or half-hidden
+    object must not carry the model away from the tracker, whose poses do not drift."""
+    if not np.isfinite(frame.T_wo).all():
+        return True
+    delta = invert_rigid(frame.T_wo) @ frame.T_wc @ invert_rigid(T_oc)  # refined object frame in the tracker's
+    angle = np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1)))
+    return bool(angle <= params.max_correction_deg and np.linalg.norm(delta[:3, 3]) <= params.max_correction_m)
+
+
 def track_frames(order: list[int], read: Callable[[int], FrameData], K: np.ndarray, params: ReconstructionParams) -> Track:
     """Track the object frame by frame against a model: the points of the keyframes registered so far, in the
     object frame, voxel-averaged (``model_voxel_m``), with normals. A new keyframe every ``keyframe_interval``
@@ -215,8 +226,10 @@ def track_frames(order: list[int], read: Callable[[int], FrameData], K: np.ndarr
 
     The first frame of ``order`` (the best frame) starts the model at the tracker's pose and fixes the object
     frame. Each frame starts from its tracker pose corrected by the last correction found
-    (``T_wo_refined @ T_wo_tracker^-1`` in the world, which carries drift of the tracker over); a frame without
-    a tracker pose starts from the last refined object-to-world pose.
+    (``T_wo_refined @ T_wo_tracker^-1`` in the world, which carries drift of the tracker over; reset after a
+    jump in time); a frame without a tracker pose starts from the last refined object-to-world pose. A frame
+    whose registration fails or leaves the tracker's bounds (:func:`within_tracker_bounds`) keeps the tracker's
+    pose.
 
     Args:
         order: frame indices, the first being the reference.
@@ -234,7 +247,11 @@ def track_frames(order: list[int], read: Callable[[int], FrameData], K: np.ndarr
     clouds: list = []
     correction = np.eye(4)
     last_T_wo = None
+    previous = None
     for n, f in enumerate(order):
+        if previous is not None and abs(f - previous) > params.interaction_stride:
+            correction = np.eye(4)  # a jump in time (back to the best frame, a resting frame): start afresh
+        previous = f
         fr = read(f)
         mask = fusable_mask(fr.object_mask, fr.arm_mask, fr.depth, params)
         points, colors = masked_points(fr.depth, fr.rgb, mask, K)
@@ -248,14 +265,15 @@ def track_frames(order: list[int], read: Callable[[int], FrameData], K: np.ndarr
         T, registered = init, model is None
         if model is not None:
             T, fitness, _ = register(cloud, model, init, params)
-            registered = fitness >= params.min_fitness
+            registered = fitness >= params.min_fitness and within_tracker_bounds(T, fr, params)
             if not registered:
-                # Mostly a side the model has not seen yet: keep the (corrected) tracker pose and fuse the frame,
-                # so that the model grows over the new side; without a tracker pose the frame is lost.
+                # Mostly a side the model has not seen yet, or a registration that ran off: keep the tracker's
+                # pose and fuse the frame, so that the model grows over a new side; without a tracker pose the
+                # frame is lost.
                 if not np.isfinite(fr.T_wo).all():
                     T_oc[n] = init
                     continue
-                T = init
+                T = invert_rigid(fr.T_wo) @ fr.T_wc
         T_oc[n], ok[n], refined[n] = T, True, registered
         last_T_wo = fr.T_wc @ invert_rigid(T)
         if registered and np.isfinite(fr.T_wo).all():
@@ -416,6 +434,7 @@ def extract_clean_mesh(vbg, params: ReconstructionParams) -> tuple[np.ndarray, n
         vertices (V,3) float64, faces (F,3) int64, vertex colours (V,3) uint8; empty arrays if nothing was fused.
     """
     import open3d as o3d
+    import trimesh
     from scipy.spatial import cKDTree
 
     empty = (np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.uint8))
@@ -442,6 +461,11 @@ def extract_clean_mesh(vbg, params: ReconstructionParams) -> tuple[np.ndarray, n
         new_faces = np.array(filled.triangle.indices.numpy(), np.int64)
         colors = colors[cKDTree(vertices).query(new_vertices)[1]]  # new vertices (if any) take their nearest's colour
         vertices, faces = new_vertices, new_faces
+        # marching cubes leaves duplicate vertices on block borders, where a hole is not a loop for the filter
+        # above: merge them and close what remains of one or two triangles
+        merged = trimesh.Trimesh(vertices, faces, vertex_colors=np.clip(colors * 255 + 0.5, 0, 255).astype(np.uint8), process=True)
+        trimesh.repair.fill_holes(merged)
+        return np.asarray(merged.vertices, np.float64), np.asarray(merged.faces, np.int64), np.asarray(merged.visual.vertex_colors)[:, :3].astype(np.uint8)
     return vertices, faces.astype(np.int64), np.clip(colors * 255 + 0.5, 0, 255).astype(np.uint8)
 
 

@@ -105,7 +105,8 @@ def reconstruct(frames: dict[int, FrameData], params: ReconstructionParams):
     return reconstruct_object(frames.__getitem__, K, (0, n - 1), 0, np.ones(n, bool), np.stack([frames[i].T_wc for i in range(n)]), np.stack([frames[i].T_wo for i in range(n)]), params)
 
 
-PARAMS = ReconstructionParams(interaction_stride=1, keyframe_interval=3, weight_threshold=2.0)
+# the bounds on the correction are three times the simulated tracker noise below
+PARAMS = ReconstructionParams(interaction_stride=1, keyframe_interval=3, weight_threshold=2.0, max_correction_deg=6.0, max_correction_m=0.018)
 
 
 @pytest.fixture(scope="module")
