@@ -123,7 +123,9 @@ def run(
     """Process a capture: discover the handled objects (every step a cached Prefect task)."""
     cfg = _load(config, set_)
     from flows.process_scan import process_scan
+    from flows.reconstruct import check_runner_options
 
+    _run_guarded(check_runner_options, runner, dask_address)  # before Prefect's server starts
     discovery = _run_guarded(process_scan, scan, out, cfg, until, runner, dask_address)
     _print_discovery(out, discovery)
 

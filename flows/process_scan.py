@@ -12,7 +12,7 @@ from prefect import flow
 from prefect.artifacts import create_table_artifact
 
 from flows.ingest import ingest_flow
-from flows.reconstruct import make_task_runner, reconstruct_objects
+from flows.reconstruct import check_runner_options, reconstruct_objects
 from pickscan_tasks.arm import arm_task
 from pickscan_tasks.candidates import candidates_task
 from pickscan_tasks.common import StoreRef, step_fingerprint
@@ -81,7 +81,7 @@ def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanCon
     """
     if until not in STAGES:
         raise ScanInputError("--until", f"stage {until!r} is not available yet; choose one of {', '.join(STAGES)}")
-    make_task_runner(runner, dask_address)  # bad runner options fail before any work
+    check_runner_options(runner, dask_address)  # bad runner options fail before any work
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     dump_config(config, run_dir / "params.yaml")

@@ -22,18 +22,23 @@ RUNNERS = ("threads", "dask")
 RECONSTRUCTION_GROUP = "reconstruction"
 
 
+def check_runner_options(runner: str, dask_address: str | None) -> None:
+    """Raise :class:`ScanInputError` (one line) for an unknown runner or an address without ``runner="dask"``."""
+    if runner not in RUNNERS:
+        raise ScanInputError("--runner", f"{runner!r} is not one of {', '.join(RUNNERS)}")
+    if dask_address and runner != "dask":
+        raise ScanInputError("--dask-address", "needs --runner dask")
+
+
 def make_task_runner(runner: str = "threads", dask_address: str | None = None, workers: int | None = None):
     """The Prefect task runner for ``runner`` (``threads`` or ``dask``); ``dask_address`` (``tcp://HOST:PORT``)
     selects an existing Dask scheduler instead of a new LocalCluster of ``workers`` processes (default: cores)."""
     from storage.capture import default_workers
 
+    check_runner_options(runner, dask_address)
     workers = workers or default_workers()
     if runner == "threads":
-        if dask_address:
-            raise ScanInputError("--dask-address", "needs --runner dask")
         return ThreadPoolTaskRunner(max_workers=workers)
-    if runner != "dask":
-        raise ScanInputError("--runner", f"{runner!r} is not one of {', '.join(RUNNERS)}")
     from prefect_dask import DaskTaskRunner
 
     if dask_address:

@@ -113,7 +113,11 @@ def test_dask_runs_the_objects_on_a_two_worker_local_cluster(prefect_server, tin
 
 
 def test_run_rejects_bad_runner_options(tiny_run):
+    from flows.reconstruct import check_runner_options
+    from storage.errors import ScanInputError
+
     done = run_cli("run", tiny_run / "scan.zarr", "--out", tiny_run.parent / "other", "--runner", "spark")
     assert done.returncode == 2 and "--runner" in done.stderr and "spark" in done.stderr
-    done = run_cli("run", tiny_run / "scan.zarr", "--out", tiny_run.parent / "other", "--dask-address", "tcp://localhost:1")
-    assert done.returncode == 2 and "needs --runner dask" in done.stderr
+    with pytest.raises(ScanInputError, match="needs --runner dask"):
+        check_runner_options("threads", "tcp://localhost:1")
+    check_runner_options("dask", "tcp://localhost:1")
