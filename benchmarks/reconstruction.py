@@ -139,6 +139,7 @@ def main() -> None:
     parser.add_argument("--runs", type=Path, default=Path("/tmp/wt6runs"))
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--speedup", action="store_true")
+    parser.add_argument("--speedup-only", action="store_true", help="skip the per-object accuracy table")
     parser.add_argument("--render", type=Path)
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="reconstruction.KEY=VALUE")
     args = parser.parse_args()
@@ -154,11 +155,11 @@ def main() -> None:
         print(f"\n{scan_dir.name}: {store.num_frames} frames at {store.fps:g} fps; camera poses and arm from {cameras}")
         print(f"{'object':<22} {'chamfer cm':>10} {'F@5mm':>6} {'pose deg':>8} {'pose cm':>7} {'s/object':>8} {'span':>5} {'fused':>5} {'lost':>4} {'unreg':>5} {'loops':>5}")
         records = object_records(store)
-        for record in records:
+        for record in [] if args.speedup_only else records:
             row = measure_object(store, truth, record, params, args.repeats, args.render, scan_dir.name)
             rows.append(row)
             print(f"{row['object']:<22} {row['chamfer_cm']:>10.3f} {row['f5mm']:>6.3f} {row['pose_deg']:>8.2f} {row['pose_cm']:>7.2f} {row['seconds']:>8.1f} {row['span_frames']:>5} {row['fused']:>5} {row['lost']:>4} {row['unregistered']:>5} {row['loops']:>5}")
-        if args.speedup and len(records) >= 2:
+        if (args.speedup or args.speedup_only) and len(records) >= 2:
             ids = [str(r["id"]) for r in records[:3]]
             t = speedup(store_path, ids, params, args.repeats)
             print(f"stage wall time for objects {ids} (median of {args.repeats}): " + ", ".join(f"{k} {v:.1f} s" for k, v in t.items()))

@@ -44,11 +44,28 @@ def make_task_runner(runner: str = "threads", dask_address: str | None = None, w
     if dask_address:
         return DaskTaskRunner(address=dask_address)
     # One thread per worker process: the work is Open3D and numpy, which gain more from processes than threads;
-    # OpenMP inside each worker is limited to one thread so that two workers do not fight over two cores.
+    # OpenMP inside each worker is limited to one thread so that two workers do not fight over two cores. The
+    # workers report to this process's Prefect API: without it each would start a temporary server of its own
+    # (seen: two more servers, 30 s each on a loaded machine, and SQLite "database is locked" errors).
+    env = {"OMP_NUM_THREADS": "1", "PREFECT_API_URL": prefect_api_url()}
     return DaskTaskRunner(
         cluster_class="distributed.LocalCluster",
-        cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None, "env": {"OMP_NUM_THREADS": "1"}},
+        cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None, "env": env},
     )
+
+
+def prefect_api_url() -> str:
+    """The Prefect API this process uses: ``PREFECT_API_URL``, else the embedded temporary server (started here
+    if it is not running yet; Prefect keeps one per process and the flows use the same)."""
+    from prefect.settings import PREFECT_API_URL
+
+    if PREFECT_API_URL.value():
+        return str(PREFECT_API_URL.value())
+    from prefect.server.api.server import SubprocessASGIServer
+
+    server = SubprocessASGIServer()
+    server.start()
+    return server.api_url
 
 
 def object_fingerprint(objects_ref: StoreRef, object_id: str, run_dir: str, params: ReconstructionParams) -> str:

@@ -48,5 +48,5 @@ def test_run_discovers_the_handled_object_and_caches_every_step(prefect_server, 
 
 
 def test_unknown_stage_is_a_one_line_error(tmp_path, small_r3d):
-    done = run_cli("run", small_r3d, "--out", tmp_path / "run", "--until", "reconstruction")
+    done = run_cli("run", small_r3d, "--out", tmp_path / "run", "--until", "tracking")
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "not available yet" in done.stderr
