@@ -116,13 +116,17 @@ def run(
     out: Annotated[Path, typer.Option("--out", "-o", help="Run folder: scan.zarr, params.yaml, timings.json, discovery.json, objects.json.")],
     config: ConfigOpt = None,
     set_: SetOpt = [],
-    until: Annotated[str, typer.Option(help="Last stage to run: discovery or tracking.")] = "discovery",
+    until: Annotated[str, typer.Option(help="Last stage to run: discovery, tracking or reconstruction.")] = "reconstruction",
+    runner: Annotated[str, typer.Option(help="Task runner of the per-object reconstruction: threads or dask.")] = "threads",
+    dask_address: Annotated[Optional[str], typer.Option(help="Existing Dask scheduler for --runner dask, tcp://HOST:PORT (default: a LocalCluster).")] = None,
 ) -> None:
     """Process a capture: discover the handled objects and track them (every step a cached Prefect task)."""
     cfg = _load(config, set_)
     from flows.process_scan import process_scan
+    from flows.reconstruct import check_runner_options
 
-    result = _run_guarded(process_scan, scan, out, cfg, until)
+    _run_guarded(check_runner_options, runner, dask_address)  # before Prefect's server starts
+    result = _run_guarded(process_scan, scan, out, cfg, until, runner, dask_address)
     _print_discovery(out, result)
     if "objects" in result:
         _print_objects(result["objects"])
