@@ -7,25 +7,34 @@ import math
 import time
 from pathlib import Path
 
+import numpy as np
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 
 from flows.ingest import ingest_flow
 from flows.process_scan import STAGES, _Steps, process_scan
 from pickscan_tasks.config import PickScanConfig, dump_config
+from pickscan_tasks.metrics import mesh_accuracy
 from pickscan_tasks.evaluation import OBJECT_COLUMNS, RESULT_COLUMNS, ChamferFn, mean_row, score_run_task
 from pickscan_tasks.oracle import STEP as ORACLE_STEP
 from pickscan_tasks.oracle import oracle_seeds_task
 from pickscan_tasks.results_tables import results_markdown, write_csv
 from storage.errors import ScanInputError
 from storage.ground_truth import GroundTruth
+from storage.mesh_io import TexturedMesh
 
 #: ``ours``: the method with its configuration; ``oracle-mask``: true masks in each handled object's clearest
 #: frame instead of discovery (SAM*'s analogue); ``gt-arm``: ours with the ground-truth arm masks.
 METHODS = ("ours", "oracle-mask", "gt-arm")
 
-#: The chamfer measure (metres) of the reconstruction issue; until it is merged, chamfer stays NaN ("–").
-CHAMFER_M: ChamferFn | None = None
+def reconstruction_chamfer_m(recon: TexturedMesh, truth: TexturedMesh) -> float:
+    """The reconstruction issue's chamfer distance (metres) of a reconstruction already moved into the true
+    mesh's frame: 10 000 seeded surface samples per mesh, refined by ICP, two-way mean, unsquared."""
+    return float(mesh_accuracy(recon.vertices, recon.faces, truth.vertices, truth.faces, np.eye(4))["chamfer_m"])
+
+
+#: The chamfer measure used by every evaluation.
+CHAMFER_M: ChamferFn = reconstruction_chamfer_m
 
 
 def is_scan_folder(path: Path) -> bool:
