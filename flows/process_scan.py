@@ -141,7 +141,8 @@ def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanCon
     if until == "reconstruction":
         started_reconstruction = time.perf_counter()
         reconstruct_objects(store_path, run_dir, None, c.reconstruction, runner, dask_address)
-        step.timings["reconstruction"] = {"seconds": round(time.perf_counter() - started_reconstruction, 3), "frames": store.num_frames}
+        recomputed = ScanStore.open(store_path, mode="r").root["reconstruction"].attrs["recomputed"]
+        step.timings["reconstruction"] = {"seconds": round(time.perf_counter() - started_reconstruction, 3), "cached": not recomputed, "frames": store.num_frames}
     step.timings["total"] = {"seconds": round(time.perf_counter() - started, 3), "frames": store.num_frames}
     (run_dir / "timings.json").write_text(json.dumps(step.timings, indent=2) + "\n")
     key = re.sub(r"[^a-z0-9-]+", "-", f"discovery-{Path(scan).stem}".lower()).strip("-")

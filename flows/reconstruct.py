@@ -130,8 +130,10 @@ def reconstruct_objects(
     objects_ref = StoreRef(store=str(store_path), group="objects", fingerprint=store.root["objects"].attrs["input_fingerprint"])
     group = store.root.require_group(RECONSTRUCTION_GROUP)
     group.attrs.update({"step": RECONSTRUCTION_GROUP, "complete": False})
+    # recorded so that the run's timings can say whether anything was recomputed
+    recomputed = [i for i in object_ids if not _is_current(store, Path(run_dir), i, object_fingerprint(objects_ref, i, str(run_dir), params))]
     task_runner = make_task_runner(runner, dask_address, workers)
     refs = reconstruct_flow.with_options(task_runner=task_runner)(objects_ref, str(run_dir), list(object_ids), params)
-    group.attrs.update({"objects": list(object_ids), "runner": runner})
+    group.attrs.update({"objects": list(object_ids), "recomputed": recomputed, "runner": runner})
     group.attrs["complete"] = True
     return refs

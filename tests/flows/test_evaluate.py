@@ -70,17 +70,34 @@ def test_eval_tables_agree_with_a_recomputation(evaluated):
         row = rows[("tiny", method)]
         found = [(i["start"], i["end"]) for i in json.loads((run / "discovery.json").read_text())["interactions"]]
         per_truth = best_interval_matching(found, spans, 0.5)
-        tp = sum(v > 0 for v in per_truth)
-        assert row["level"] == "interactions"  # no tracking yet: detections are interactions
-        assert (int(row["detections"]), int(row["true_positives"]), int(row["false_positives"])) == (len(found), tp, len(found) - tp)
-        assert number(row["recall"]) == pytest.approx(tp / len(spans))
-        assert number(row["precision"]) == pytest.approx(tp / len(found)) if found else row["precision"] == ""
         assert number(row["interaction_tiou"]) == pytest.approx(np.mean(per_truth), abs=1e-5)
+        # detections are the tracked objects that survived duplicate suppression, matched on mask IoU
+        assert row["level"] == "objects"
+        objects = [o for o in json.loads((run / "objects.json").read_text())["objects"] if not o["suppressed"]]
+        store = zarr.open_group(str(run / "scan.zarr"), mode="r")
+        handled = sorted({int(k) for k, _, _ in truth.interactions})
+        ious = np.zeros((len(objects), len(handled)))
+        for i, o in enumerate(objects):
+            mine = np.asarray(store["objects"][str(o["id"])]["mask"][...])
+            for j, k in enumerate(handled):
+                theirs = np.asarray(truth.instance[...]) == k + 1
+                either = (mine | theirs).reshape(len(mine), -1).any(axis=1)
+                inter = (mine & theirs).reshape(len(mine), -1).sum(axis=1)[either]
+                union = (mine | theirs).reshape(len(mine), -1).sum(axis=1)[either]
+                ious[i, j] = float(np.mean(inter / union)) if either.any() else 0.0
+        assert len(handled) == 1  # so the best object is the one-to-one assignment
+        matched = [max((ious[i, 0] for i in range(len(objects))), default=0.0)]
+        matched = [v if v >= 0.5 else 0.0 for v in matched]
+        tp = sum(v > 0 for v in matched)
+        assert (int(row["detections"]), int(row["true_positives"]), int(row["false_positives"])) == (len(objects), tp, len(objects) - tp)
+        assert number(row["recall"]) == pytest.approx(tp / len(handled))
+        assert number(row["precision"]) == pytest.approx(tp / len(objects)) if objects else row["precision"] == ""
+        assert number(row["mask_iou"]) == pytest.approx(np.mean(matched), abs=1e-4)
         timings = json.loads((run / "timings.json").read_text())
         assert number(row["runtime_s"]) == pytest.approx(sum(t.get("compute_s") or 0 for k, t in timings.items() if k not in ("ingest", "total")), abs=1e-3)
-        assert row["mask_iou"] == row["chamfer_cm"] == ""  # no object masks or meshes before tracking
+        assert (row["chamfer_cm"] == "") == (tp == 0)  # chamfer over matched objects only
         mean = rows[("mean", method)]
-        assert all(mean[c] == row[c] for c in ("precision", "recall", "false_positives", "interaction_tiou"))  # one scan
+        assert all(mean[c] == row[c] for c in ("precision", "recall", "false_positives", "interaction_tiou", "mask_iou"))  # one scan
     assert yaml_arm_backend(results / "runs" / "tiny" / "ours") == "appearance"
     oracle = rows[("tiny", "oracle-mask")]
     assert oracle["level"] == "oracle" and oracle["precision"] == oracle["false_positives"] == oracle["interaction_tiou"] == ""
