@@ -111,6 +111,54 @@ class PoseParams(Section):
     """Running median of the keyframe corrections over this many keyframes (odd; 1 = none)."""
 
 
+class OdometryParams(Section):
+    """Camera poses by RGB-D odometry, for captures that have none (the ``camera`` step)."""
+
+    rate_hz: float = Field(15.0, gt=0)
+    """Odometry runs on frames about this far apart in time (every round(fps / rate_hz)-th frame, and the last);
+    the frames in between are interpolated (slerp and linear). 15 Hz keeps steps small at hand-held speeds
+    (a few cm, a few degrees) while running a quarter of the 60 fps frames."""
+
+    method: Literal["hybrid", "point_to_plane"] = "point_to_plane"
+    """Open3D's tensor RGB-D odometry cost: ``point_to_plane`` (depth only) or ``hybrid`` (depth and intensity).
+    Measured on synthetic captures (benchmarks/odometry.py): point-to-plane drifts less, because the intensity term
+    suffers from vignetting and shading that change as the camera moves."""
+
+    iterations: tuple[int, int, int] = (10, 5, 3)
+    """Gauss-Newton iterations per pyramid level, coarse to fine (Open3D's defaults)."""
+
+    depth_max_m: float = Field(3.0, gt=0)
+    """Depth beyond this is not used (Open3D's default; like the rest of the pipeline's 3 m truncation)."""
+
+    max_correspondence_m: float = Field(0.07, gt=0)
+    """Depth difference beyond which a pixel pair is not a correspondence (Open3D's ``depth_outlier_trunc``, default 0.07 m)."""
+
+    huber_m: float = Field(0.05, gt=0)
+    """Huber threshold of the depth residual (Open3D's ``depth_huber_delta``, default 0.05 m)."""
+
+    min_fitness: float = Field(0.5, ge=0, le=1)
+    """A step whose fraction of pixels with a correspondence is below this has failed and takes the prior."""
+
+    max_deviation_m: float = Field(0.05, gt=0)
+    """A step whose estimate is farther than this from the prior (gyroscope rotation, constant-velocity
+    translation) is implausible at hand-held speeds and takes the prior."""
+
+    max_deviation_deg: float = Field(5.0, gt=0)
+    """A step whose rotation differs from the prior's by more than this takes the prior."""
+
+    keyframe_fitness: float = Field(0.8, ge=0, le=1)
+    """A frame becomes the new keyframe when its overlap (fitness) with the current keyframe drops below this."""
+
+    keyframe_max_m: float = Field(0.10, gt=0)
+    """... or when it is farther than this from the keyframe."""
+
+    keyframe_max_deg: float = Field(10.0, gt=0)
+    """... or turned by more than this from the keyframe."""
+
+    gravity_window_s: float = Field(0.5, gt=0)
+    """The world's up direction is the mean accelerometer reading over this long at the start (with an IMU)."""
+
+
 class InitialCloudParams(Section):
     """The initial (static-phase) point cloud and its distance structure."""
 
@@ -220,6 +268,9 @@ class PickScanConfig(Section):
 
     arm: ArmParams = ArmParams()
     """Arm segmentation."""
+
+    odometry: OdometryParams = OdometryParams()
+    """Camera poses by RGB-D odometry (captures without poses)."""
 
     static: StaticParams = StaticParams()
     """End of the static phase."""

@@ -51,3 +51,21 @@ def trajectory_errors(poses: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray,
     rel = np.einsum("nji,njk->nik", truth[:, :3, :3], poses[:, :3, :3])
     dr = np.degrees(np.linalg.norm(Rotation.from_matrix(rel).as_rotvec(), axis=1))
     return dt, dr
+
+
+def align_trajectory(poses: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """``poses`` (T,4,4) camera-to-world in their own world, moved rigidly into the world of ``truth`` (T,4,4).
+
+    For trajectories estimated in a world of their own (odometry starts at its first camera). The rotation is
+    the chordal mean of the per-frame world rotations ``R_truth R_pose^T`` (well-defined even when the camera
+    hardly moves, unlike a fit of camera centres); the translation then matches the mean camera centres. Frames
+    with non-finite poses are ignored in the fit.
+    """
+    ok = np.isfinite(poses).all(axis=(1, 2)) & np.isfinite(truth).all(axis=(1, 2))
+    M = np.einsum("nij,nkj->ik", truth[ok, :3, :3], poses[ok, :3, :3])
+    U, _, Vt = np.linalg.svd(M)
+    W = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    t = (truth[ok, :3, 3] - poses[ok, :3, 3] @ W.T).mean(axis=0)
+    align = np.eye(4)
+    align[:3, :3], align[:3, 3] = W, t
+    return align @ poses
