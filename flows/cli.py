@@ -199,7 +199,7 @@ def _print_summary(store_path, as_json: bool) -> None:
         ("resolution", f"{summary['width']}x{summary['height']} (RGB source {summary['source_resolution'][0]}x{summary['source_resolution'][1]})"),
         ("fps / duration", f"{summary['fps']:g} fps, {summary['duration_s']:.2f} s"),
         ("K", f"fx {K[0][0]:.3f}  fy {K[1][1]:.3f}  cx {K[0][2]:.3f}  cy {K[1][2]:.3f}"),
-        ("poses", f"trajectory {summary['trajectory_length_m']:.3f} m" if summary["has_poses"] else "none (flagged: poses must be estimated)"),
+        ("poses", f"trajectory {summary['trajectory_length_m']:.3f} m" if summary["has_poses"] else "none (estimated by RGB-D odometry in `pickscan run`)"),
         ("depth valid", f"{100 * summary['depth_valid_fraction']:.1f} % of pixels (worst frame {summary['depth_valid_fraction_min_frame']})"),
         ("confidence / IMU", f"{'yes' if summary['has_confidence'] else 'no'} / {summary['imu_samples']} samples"),
         ("steps", ", ".join(f"{k}{'' if v else ' (incomplete)'}" for k, v in summary["steps"].items())),

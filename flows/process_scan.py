@@ -19,6 +19,7 @@ from pickscan_tasks.config import PickScanConfig, dump_config
 from pickscan_tasks.initial_cloud import initial_cloud_task
 from pickscan_tasks.interactions import best_frames_task, interactions_task
 from pickscan_tasks.moving import moving_task
+from pickscan_tasks.odometry import camera_task
 from pickscan_tasks.poses import refine_poses_task
 from pickscan_tasks.static_phase import static_end_task
 from storage.errors import ScanInputError
@@ -85,9 +86,10 @@ def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanCon
     step = _Steps(inp.store)
     step.timings["ingest"] = {"seconds": round(time.perf_counter() - started, 3), "frames": ScanStore.open(store_path, mode="r").num_frames}
     c = config
-    static = step(static_end_task, "static", (inp,), c.static, c.initial_cloud, c.moving)
-    cloud = step(initial_cloud_task, "initial_cloud", (static,), c.initial_cloud, c.static.guard_s)
-    poses = step(refine_poses_task, "poses", (cloud,), c.poses, c.moving.depth_trunc_m)
+    camera = step(camera_task, "camera", (inp,), c.odometry)
+    static = step(static_end_task, "static", (camera,), c.static, c.initial_cloud, c.moving)
+    cloud = step(initial_cloud_task, "initial_cloud", (static, camera), c.initial_cloud, c.static.guard_s)
+    poses = step(refine_poses_task, "poses", (cloud, camera), c.poses, c.moving.depth_trunc_m)
     moving = step(moving_task, "moving", (poses, cloud), c.moving)
     arm = step(arm_task, "arm", (moving, static), c.arm, c.moving.rho_m, c.moving.depth_trunc_m)
     candidates = step(candidates_task, "candidates", (arm, moving), c.candidates, c.moving)

@@ -8,6 +8,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 import zarr
 from prefect.cache_policies import INPUTS, TASK_SOURCE
 from pydantic import BaseModel, ConfigDict
@@ -45,6 +46,15 @@ class StoreRef(BaseModel):
     store: str
     group: str
     fingerprint: str
+
+
+#: The step group whose ``poses`` (T,4,4) every later step works with (the capture's, or estimated).
+CAMERA_GROUP = "camera"
+
+
+def camera_poses(store: ScanStore) -> np.ndarray:
+    """The (T,4,4) float64 camera-to-world poses of the ``camera`` step."""
+    return np.asarray(store.root[CAMERA_GROUP]["poses"][...])
 
 
 def step_fingerprint(step: str, *parts: object) -> str:

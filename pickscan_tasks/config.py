@@ -146,13 +146,16 @@ class OdometryParams(Section):
     max_deviation_deg: float = Field(5.0, gt=0)
     """A step whose rotation differs from the prior's by more than this takes the prior."""
 
-    keyframe_fitness: float = Field(0.8, ge=0, le=1)
-    """A frame becomes the new keyframe when its overlap (fitness) with the current keyframe drops below this."""
+    keyframe_fitness: float = Field(0.6, ge=0, le=1)
+    """A frame becomes the new keyframe when its overlap (fitness) with the current keyframe drops below this.
+    Fewer keyframes drift less (each hand-over adds the error of one step); measured on paper-1 seed 0's first
+    1200 frames (benchmarks/odometry.py): 0.8 / 0.1 m / 10 deg -> 2.1 cm, 1.7 deg median error; 0.6 / 0.2 m /
+    20 deg -> 1.1 cm, 0.76 deg; 0.4 / 0.4 m / 40 deg -> 2.3 cm, 2.7 deg (too little overlap left)."""
 
-    keyframe_max_m: float = Field(0.10, gt=0)
+    keyframe_max_m: float = Field(0.20, gt=0)
     """... or when it is farther than this from the keyframe."""
 
-    keyframe_max_deg: float = Field(10.0, gt=0)
+    keyframe_max_deg: float = Field(20.0, gt=0)
     """... or turned by more than this from the keyframe."""
 
     gravity_window_s: float = Field(0.5, gt=0)

@@ -16,7 +16,7 @@ from prefect import task
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, camera_poses, writing_step
 from pickscan_tasks.config import InitialCloudParams
 from storage.errors import ScanInputError
 from storage.geometry import unit_rays
@@ -197,14 +197,14 @@ def load_grid(store: ScanStore) -> DistanceGrid:
 
 
 @task(name="initial-cloud", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
-def initial_cloud_task(static: StoreRef, params: InitialCloudParams, guard_s: float, fingerprint: str) -> StoreRef:
-    """Fuse the static phase into ``initial_cloud/points`` and save its distance grid ``initial_cloud/grid``."""
+def initial_cloud_task(static: StoreRef, camera: StoreRef, params: InitialCloudParams, guard_s: float, fingerprint: str) -> StoreRef:
+    """Fuse the static phase (with the ``camera`` step's poses) into ``initial_cloud/points`` and save its distance grid ``initial_cloud/grid``."""
     with writing_step(static.store, "initial_cloud", params.model_dump(mode="json"), fingerprint) as (store, group, attrs):
         end = int(store.root["static"].attrs["static_end_frame"])
         stop = max(1, end - int(round(guard_s * store.fps)))
         depth = store.input["depth"]
         conf = store.input["confidence"] if "confidence" in store.input else None
-        points = fuse_static_cloud(lambda i: depth[i], store.poses, store.K, stop, store.fps, params, (lambda i: conf[i]) if conf is not None else None)
+        points = fuse_static_cloud(lambda i: depth[i], camera_poses(store), store.K, stop, store.fps, params, (lambda i: conf[i]) if conf is not None else None)
         if len(points) == 0:
             raise ScanInputError(store.path, "the static phase has no depth to build the initial cloud from", 0)
         grid = DistanceGrid.build(points, params.voxel_m, params.grid_margin_m, params.max_grid_cells)

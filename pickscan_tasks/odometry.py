@@ -25,11 +25,10 @@ import open3d as o3d
 from prefect import task
 from scipy.spatial.transform import Rotation, Slerp
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
+from pickscan_tasks.common import CAMERA_GROUP, STEP_CACHE_POLICY, StoreRef, writing_step
 from pickscan_tasks.config import OdometryParams
+from pickscan_tasks.poses import interpolate_corrections
 from storage.store import ScanStore
-
-CAMERA_GROUP = "camera"
 
 _OD = o3d.t.pipelines.odometry
 _METHODS = {"hybrid": _OD.Method.Hybrid, "point_to_plane": _OD.Method.PointToPlane}
@@ -102,7 +101,8 @@ class RGBDAligner:
     """Open3D multi-scale RGB-D odometry with fixed intrinsics and parameters.
 
     ``align(source, target, init)`` returns ``(T, fitness)``: T (4,4) maps source-camera points to the target
-    camera (``T = inv(pose_target) @ pose_source``), fitness the fraction of target pixels with a correspondence.
+    camera (``T = inv(pose_target) @ pose_source``), fitness the fraction of target pixels with a correspondence
+    (0 when the alignment failed, with ``T = init``).
     """
 
     def __init__(self, K: np.ndarray, params: OdometryParams) -> None:
@@ -113,9 +113,12 @@ class RGBDAligner:
         self.depth_max = params.depth_max_m
 
     def align(self, source: o3d.t.geometry.RGBDImage, target: o3d.t.geometry.RGBDImage, init: np.ndarray) -> tuple[np.ndarray, float]:
-        result = _OD.rgbd_odometry_multi_scale(
-            source, target, self.K, o3d.core.Tensor(np.asarray(init, dtype="=f8")), 1.0, self.depth_max, self.criteria, self.method, self.loss
-        )
+        try:
+            result = _OD.rgbd_odometry_multi_scale(
+                source, target, self.K, o3d.core.Tensor(np.asarray(init, dtype="=f8")), 1.0, self.depth_max, self.criteria, self.method, self.loss
+            )
+        except RuntimeError:  # Open3D raises on a singular system (no depth, a featureless view): a failed step
+            return init, 0.0
         T = result.transformation.numpy()
         if not np.isfinite(T).all():
             return init, 0.0
@@ -124,8 +127,6 @@ class RGBDAligner:
 
 def interpolate_poses(frames: np.ndarray, poses: np.ndarray, num_frames: int) -> np.ndarray:
     """Poses at increasing ``frames`` (M,) -> (T,4,4) for every frame: slerp of rotations, linear translations."""
-    from pickscan_tasks.poses import interpolate_corrections
-
     return interpolate_corrections(np.asarray(frames, float), poses, num_frames)
 
 
@@ -225,11 +226,6 @@ def sequential_reader(store: ScanStore) -> Callable[[int], tuple[np.ndarray, np.
         return colour[i - c * chunk], metres[i - c * chunk]
 
     return read
-
-
-def camera_poses(store: ScanStore) -> np.ndarray:
-    """The (T,4,4) camera-to-world poses the steps after ``camera`` work with."""
-    return np.asarray(store.root[CAMERA_GROUP]["poses"][...])
 
 
 @task(name="camera", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")

@@ -1,4 +1,4 @@
-"""Step 4: camera pose refinement of the device (VIO) poses against the initial scene.
+"""Step 4: camera pose refinement of the ``camera`` step's poses (device VIO or RGB-D odometry) against the initial scene.
 
 One frame per ``keyframe_interval_s`` is aligned to the initial cloud by robust point-to-plane ICP (Gauss-Newton with a
 Huber weight, correspondences from a KD-tree built once); the correction ``T_refined @ T_vio^-1`` of the
@@ -13,9 +13,8 @@ from prefect import task
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation, Slerp
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, camera_poses, writing_step
 from pickscan_tasks.config import PoseParams
-from storage.errors import ScanInputError
 
 #: Huber threshold of the point-to-plane residual, metres (about twice the depth noise at arm's length).
 HUBER_M = 0.005
@@ -157,14 +156,13 @@ def refine_poses(read_depth, vio: np.ndarray, K: np.ndarray, cloud: np.ndarray, 
 
 
 @task(name="refine-poses", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
-def refine_poses_task(cloud_ref: StoreRef, params: PoseParams, depth_trunc: float, fingerprint: str) -> StoreRef:
-    """``poses/refined`` (T,4,4) camera-to-world from the device poses and the initial cloud."""
+def refine_poses_task(cloud_ref: StoreRef, camera: StoreRef, params: PoseParams, depth_trunc: float, fingerprint: str) -> StoreRef:
+    """``poses/refined`` (T,4,4) camera-to-world from the ``camera`` step's poses (the device's, or odometry's)
+    and the initial cloud."""
     with writing_step(cloud_ref.store, "poses", params.model_dump(mode="json"), fingerprint) as (store, group, attrs):
-        if not store.input.attrs.get("has_poses"):
-            raise ScanInputError(store.path, "the capture has no camera poses; estimating them by RGB-D odometry is not implemented yet", 0)
         depth = store.input["depth"]
         cloud = np.asarray(store.root["initial_cloud"]["points"][...])
-        refined, summary = refine_poses(lambda i: depth[i], store.poses, store.K, cloud, store.fps, params, depth_trunc)
+        refined, summary = refine_poses(lambda i: depth[i], camera_poses(store), store.K, cloud, store.fps, params, depth_trunc)
         group.create_array("refined", data=refined)
         attrs.update(summary)
     return StoreRef(store=cloud_ref.store, group="poses", fingerprint=fingerprint)

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 from prefect import task
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, camera_poses, writing_step
 from pickscan_tasks.config import InitialCloudParams, MovingParams, StaticParams
 from pickscan_tasks.initial_cloud import DistanceGrid, VoxelAccumulator, world_points
 from pickscan_tasks.moving import occluders
@@ -86,11 +86,11 @@ def find_static_end(
 
 
 @task(name="static-end", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
-def static_end_task(inp: StoreRef, params: StaticParams, cloud: InitialCloudParams, moving: MovingParams, fingerprint: str) -> StoreRef:
-    """Find the end of the static phase; group ``static`` with attribute ``static_end_frame``."""
-    with writing_step(inp.store, "static", params.model_dump(mode="json"), fingerprint) as (store, _, attrs):
+def static_end_task(camera: StoreRef, params: StaticParams, cloud: InitialCloudParams, moving: MovingParams, fingerprint: str) -> StoreRef:
+    """Find the end of the static phase (with the ``camera`` step's poses); group ``static`` with attribute ``static_end_frame``."""
+    with writing_step(camera.store, "static", params.model_dump(mode="json"), fingerprint) as (store, _, attrs):
         depth = store.input["depth"]
         attrs["static_end_frame"] = find_static_end(
-            lambda a, b: depth[a:b], store.num_frames, store.poses, store.K, store.fps, params, cloud, moving
+            lambda a, b: depth[a:b], store.num_frames, camera_poses(store), store.K, store.fps, params, cloud, moving
         )
-    return StoreRef(store=inp.store, group="static", fingerprint=fingerprint)
+    return StoreRef(store=camera.store, group="static", fingerprint=fingerprint)

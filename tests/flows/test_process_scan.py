@@ -39,7 +39,7 @@ def test_run_discovers_the_handled_object_and_caches_every_step(prefect_server, 
     assert again.returncode == 0, again.stderr
     second = json.loads((out / "timings.json").read_text())
     steps = [k for k in second if k not in ("ingest", "total")]
-    assert all(second[k]["cached"] for k in steps) and len(steps) == 8
+    assert all(second[k]["cached"] for k in steps) and len(steps) == 9
 
     late = run_cli("run", tiny_capture / "scan.r3d", "--out", out, "--set", "best_frame.iou_threshold=0.6")
     assert late.returncode == 0, late.stderr
@@ -50,3 +50,36 @@ def test_run_discovers_the_handled_object_and_caches_every_step(prefect_server, 
 def test_unknown_stage_is_a_one_line_error(tmp_path, small_r3d):
     done = run_cli("run", small_r3d, "--out", tmp_path / "run", "--until", "reconstruction")
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "not available yet" in done.stderr
+
+
+def _write_bundlesdf(store: ScanStore, root):
+    """The store's frames as a BundleSDF folder: RGB PNGs, uint16 millimetre depth PNGs, cam_K.txt; no poses."""
+    import cv2
+    import numpy as np
+
+    (root / "rgb").mkdir(parents=True)
+    (root / "depth").mkdir()
+    np.savetxt(root / "cam_K.txt", store.K)
+    for i in range(store.num_frames):
+        cv2.imwrite(str(root / "rgb" / f"{i:05d}.png"), store.input["rgb"][i][..., ::-1])
+        depth = np.nan_to_num(store.input["depth"][i] * 1000.0, nan=0.0)
+        cv2.imwrite(str(root / "depth" / f"{i:05d}.png"), np.clip(np.rint(depth), 0, 65535).astype(np.uint16))
+
+
+def test_run_on_a_pose_less_bundlesdf_folder_estimates_the_poses(prefect_server, tiny_scan, tmp_path):
+    from storage.ingest import ingest_to_store
+    from storage.readers import open_capture
+
+    source = ingest_to_store(open_capture(tiny_scan.out / "scan.r3d"), tmp_path / "source.zarr", chunk_frames=16, input_fingerprint="t", params={})
+    folder = tmp_path / "bundlesdf"
+    _write_bundlesdf(source, folder)
+    out = tmp_path / "run"
+    done = run_cli("run", folder, "--out", out, "--until", "discovery", "--set", f"ingest.fps={source.fps}")
+    assert done.returncode == 0, done.stderr
+    store = ScanStore.open(out / "scan.zarr", mode="r")
+    assert not store.input.attrs["has_poses"]
+    camera = store.root["camera"]
+    assert camera.attrs["source"] == "rgbd-odometry" and camera.attrs["world"] == "first-camera"  # no IMU in BundleSDF
+    assert store.root["poses"]["refined"].shape == (source.num_frames, 4, 4)
+    discovery = json.loads((out / "discovery.json").read_text())
+    assert discovery["fps"] == source.fps
