@@ -30,6 +30,9 @@ from pickscan_tasks.config import OdometryParams
 from pickscan_tasks.poses import interpolate_corrections
 from storage.store import ScanStore
 
+#: Factor on the constant-velocity prior after each step that took the prior (half-life of one step).
+PRIOR_VELOCITY_DECAY = 0.5
+
 _OD = o3d.t.pipelines.odometry
 _METHODS = {"hybrid": _OD.Method.Hybrid, "point_to_plane": _OD.Method.PointToPlane}
 
@@ -171,7 +174,8 @@ def estimate_poses(
         pose, fitness = _aligned(aligner, image, keyframe, estimated, prior, params)
         if pose is None and previous[0] != keyframe[0]:  # the keyframe may be out of view: try the last frame
             pose, fitness = _aligned(aligner, image, previous, estimated, prior, params)
-        if pose is None:
+        on_prior = pose is None
+        if on_prior:
             pose, fitness = prior, 0.0
             fallbacks += 1
         estimated[k] = pose
@@ -181,9 +185,12 @@ def estimate_poses(
             keyframes += 1
         previous = (k, image)
         motion = np.linalg.inv(estimated[k - 1]) @ pose
+        # A step on the prior measured nothing: its velocity decays, so that a run of failures (no depth, a
+        # covered lens) slows the camera down instead of extrapolating it away.
+        gain = PRIOR_VELOCITY_DECAY / max(dt, 1e-6) if on_prior else 1.0 / max(dt, 1e-6)
         velocity = np.eye(4)
-        velocity[:3, 3] = motion[:3, 3] / max(dt, 1e-6)
-        velocity[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(motion[:3, :3]).as_rotvec() / max(dt, 1e-6)).as_matrix()
+        velocity[:3, 3] = motion[:3, 3] * gain
+        velocity[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(motion[:3, :3]).as_rotvec() * gain).as_matrix()
     world = gravity_alignment(imu, float(timestamps[0]), params.gravity_window_s) if has_imu else None
     if world is not None:
         to_world = np.eye(4)

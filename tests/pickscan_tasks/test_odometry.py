@@ -142,3 +142,15 @@ def test_tiny_capture_without_poses_is_tracked(tiny_scan, tmp_path):
     up = np.einsum("nij,nj->ni", poses[:, :3, :3].transpose(0, 2, 1), np.broadcast_to([0, 1.0, 0], (len(poses), 3)))
     true_up = np.einsum("nij,nj->ni", truth[:, :3, :3].transpose(0, 2, 1), np.broadcast_to([0, 1.0, 0], (len(poses), 3)))
     assert np.degrees(np.arccos(np.clip((up * true_up).sum(axis=1), -1, 1))).max() < TINY_TILT_DEG
+
+
+def test_a_run_of_failures_slows_the_camera_down():
+    """Two good frames give a velocity; then the depth is gone: the prior's steps halve each time instead of
+    carrying the camera away at constant speed."""
+    truth = [_pose([0, 0, 0], [0.0, 0.0, 0.0]), _pose([0, 0, 0], [0.01, 0.0, 0.0])]
+    blank = (np.zeros((H, W, 3), np.uint8), np.full((H, W), np.nan, np.float32))
+    frames = [_render(p) for p in truth] + [blank] * 4
+    poses, summary = estimate_poses(lambda i: frames[i], np.arange(6) / 10.0, 10.0, K, None, OdometryParams())
+    assert summary["steps_on_prior"] == 4
+    steps = np.diff(poses[:, 0, 3])
+    np.testing.assert_allclose(steps, [0.01, 0.01, 0.005, 0.0025, 0.00125], atol=5e-4)
