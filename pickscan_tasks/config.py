@@ -121,8 +121,10 @@ class OdometryParams(Section):
 
     method: Literal["hybrid", "point_to_plane"] = "point_to_plane"
     """Open3D's tensor RGB-D odometry cost: ``point_to_plane`` (depth only) or ``hybrid`` (depth and intensity).
-    Measured on synthetic captures (benchmarks/odometry.py): point-to-plane drifts less, because the intensity term
-    suffers from vignetting and shading that change as the camera moves."""
+    Open3D compares intensities at the nearest pixel, without interpolation, which limits hybrid to about half a
+    pixel at 192x256 (tests/pickscan_tasks/test_odometry.py); on paper-1 seed 0's first 1200 frames
+    (benchmarks/odometry.py, keyframes 0.8/0.1 m/10 deg) point-to-plane erred by 2.1 cm and 1.7 deg (median),
+    hybrid by 4.4 cm and 2.2 deg, at half the speed."""
 
     iterations: tuple[int, int, int] = (10, 5, 3)
     """Gauss-Newton iterations per pyramid level, coarse to fine (Open3D's defaults)."""
