@@ -5,6 +5,7 @@ For each scan folder (``scan.r3d`` + ``gt.zarr``) given, the capture is ingested
 had none, and the script prints frames/s (median of ``--runs`` runs) and the trajectory error after a rigid
 alignment to the truth (:func:`pickscan_tasks.metrics.align_trajectory`): median and max translation (cm) and
 rotation (degrees), beside the error of the device (VIO) poses, which live in the true world already.
+The estimated poses are saved as ``--work/<scan>.odometry-poses.npy``.
 
     .venv/bin/python benchmarks/odometry.py /tmp/bench/paper-1-s0 --work /tmp/odometry-runs [--frames 1800] [--set method=hybrid]
 """
@@ -65,6 +66,7 @@ def main() -> None:
             speeds.append(n / (time.perf_counter() - started))
         runs = ", ".join(f"{s:.0f}" for s in speeds)
         estimate = align_trajectory(poses, truth)
+        np.save(args.work / f"{scan.name}.odometry-poses.npy", poses)
         print(f"{scan.name:<14} {n:>6} {statistics.median(speeds):6.1f} ({runs}){'':<{max(0, 17 - len(runs))}} {_errors(estimate, truth):<44} {_errors(store.poses[:n], truth):<28} {summary['keyframes']}, {summary['steps_on_prior']}")
 
 
