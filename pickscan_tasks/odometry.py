@@ -162,13 +162,14 @@ def estimate_poses(
     estimated = np.tile(np.eye(4), (len(frames), 1, 1))
     keyframe = (0, rgbd_image(*read_frame(int(frames[0]))))
     previous = keyframe
-    velocity = np.eye(4)  # the last step's motion, camera-to-camera (previous frame's axes), per second
+    # The last step's motion per second (m/s and rotation vector in rad/s), in the previous camera's axes.
+    linear, angular = np.zeros(3), np.zeros(3)
     keyframes, fallbacks = 1, 0
     for k in range(1, len(frames)):
         dt = float(timestamps[frames[k]] - timestamps[frames[k - 1]])
         step = np.eye(4)
-        step[:3, :3] = gyro[k - 1].T @ gyro[k] if gyro is not None else Rotation.from_rotvec(Rotation.from_matrix(velocity[:3, :3]).as_rotvec() * dt).as_matrix()
-        step[:3, 3] = velocity[:3, 3] * dt
+        step[:3, :3] = gyro[k - 1].T @ gyro[k] if gyro is not None else Rotation.from_rotvec(angular * dt).as_matrix()
+        step[:3, 3] = linear * dt
         prior = estimated[k - 1] @ step
         image = rgbd_image(*read_frame(int(frames[k])))
         pose, fitness = _aligned(aligner, image, keyframe, estimated, prior, params)
@@ -188,9 +189,7 @@ def estimate_poses(
         # A step on the prior measured nothing: its velocity decays, so that a run of failures (no depth, a
         # covered lens) slows the camera down instead of extrapolating it away.
         gain = PRIOR_VELOCITY_DECAY / max(dt, 1e-6) if on_prior else 1.0 / max(dt, 1e-6)
-        velocity = np.eye(4)
-        velocity[:3, 3] = motion[:3, 3] * gain
-        velocity[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(motion[:3, :3]).as_rotvec() * gain).as_matrix()
+        linear, angular = motion[:3, 3] * gain, Rotation.from_matrix(motion[:3, :3]).as_rotvec() * gain
     world = gravity_alignment(imu, float(timestamps[0]), params.gravity_window_s) if has_imu else None
     if world is not None:
         to_world = np.eye(4)
