@@ -86,7 +86,9 @@ def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanCon
     step = _Steps(inp.store)
     step.timings["ingest"] = {"seconds": round(time.perf_counter() - started, 3), "frames": ScanStore.open(store_path, mode="r").num_frames}
     c = config
-    camera = step(camera_task, "camera", (inp,), c.odometry)
+    # Odometry's parameters concern only captures without poses; elsewhere they must not invalidate the cache.
+    has_poses = bool(ScanStore.open(store_path, mode="r").input.attrs.get("has_poses"))
+    camera = step(camera_task, "camera", (inp,), None if has_poses else c.odometry)
     static = step(static_end_task, "static", (camera,), c.static, c.initial_cloud, c.moving)
     cloud = step(initial_cloud_task, "initial_cloud", (static, camera), c.initial_cloud, c.static.guard_s)
     poses = step(refine_poses_task, "poses", (cloud, camera), c.poses, c.moving.depth_trunc_m)

@@ -235,15 +235,16 @@ def sequential_reader(store: ScanStore) -> Callable[[int], tuple[np.ndarray, np.
 
 
 @task(name="camera", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
-def camera_task(inp: StoreRef, params: OdometryParams, fingerprint: str) -> StoreRef:
+def camera_task(inp: StoreRef, params: OdometryParams | None, fingerprint: str) -> StoreRef:
     """Group ``camera``: ``poses`` (T,4,4) camera-to-world, the capture's own (attribute ``source: capture``) or
-    estimated by RGB-D odometry (``source: rgbd-odometry``, with the run's summary)."""
-    with writing_step(inp.store, CAMERA_GROUP, params.model_dump(mode="json"), fingerprint) as (store, group, attrs):
+    estimated by RGB-D odometry (``source: rgbd-odometry``, with the run's summary). ``params`` may be None for
+    a capture with poses (the defaults apply otherwise)."""
+    with writing_step(inp.store, CAMERA_GROUP, params.model_dump(mode="json") if params else {}, fingerprint) as (store, group, attrs):
         if store.input.attrs.get("has_poses"):
             poses, summary = store.poses, {"source": "capture"}
         else:
             imu = np.asarray(store.input["imu"][...]) if "imu" in store.input else None
-            poses, summary = estimate_poses(sequential_reader(store), store.timestamps, store.fps, store.K, imu, params)
+            poses, summary = estimate_poses(sequential_reader(store), store.timestamps, store.fps, store.K, imu, params or OdometryParams())
             summary = {"source": "rgbd-odometry", **summary}
         group.create_array("poses", data=poses)
         attrs.update(summary)

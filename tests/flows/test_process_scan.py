@@ -41,7 +41,8 @@ def test_run_discovers_the_handled_object_and_caches_every_step(prefect_server, 
     steps = [k for k in second if k not in ("ingest", "total")]
     assert all(second[k]["cached"] for k in steps) and len(steps) == 9
 
-    late = run_cli("run", tiny_capture / "scan.r3d", "--out", out, "--set", "best_frame.iou_threshold=0.6")
+    # odometry's parameters do not concern a capture with poses: changing them reruns nothing
+    late = run_cli("run", tiny_capture / "scan.r3d", "--out", out, "--set", "best_frame.iou_threshold=0.6", "--set", "odometry.rate_hz=10")
     assert late.returncode == 0, late.stderr
     third = json.loads((out / "timings.json").read_text())
     assert [k for k in steps if not third[k]["cached"]] == ["best_frames"]  # only the step after the change
@@ -61,9 +62,9 @@ def _write_bundlesdf(store: ScanStore, root):
     (root / "depth").mkdir()
     np.savetxt(root / "cam_K.txt", store.K)
     for i in range(store.num_frames):
-        cv2.imwrite(str(root / "rgb" / f"{i:05d}.png"), store.input["rgb"][i][..., ::-1])
         depth = np.nan_to_num(store.input["depth"][i] * 1000.0, nan=0.0)
-        cv2.imwrite(str(root / "depth" / f"{i:05d}.png"), np.clip(np.rint(depth), 0, 65535).astype(np.uint16))
+        assert cv2.imwrite(str(root / "rgb" / f"{i:05d}.png"), store.input["rgb"][i][..., ::-1])
+        assert cv2.imwrite(str(root / "depth" / f"{i:05d}.png"), np.clip(np.rint(depth), 0, 65535).astype(np.uint16))
 
 
 def test_run_on_a_pose_less_bundlesdf_folder_estimates_the_poses(prefect_server, tiny_scan, tmp_path):
