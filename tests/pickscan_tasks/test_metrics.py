@@ -11,6 +11,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from pickscan_tasks.metrics import (
+    align_trajectory,
     chamfer_distance,
     f_score,
     masks_iou,
@@ -20,6 +21,7 @@ from pickscan_tasks.metrics import (
     object_pose_errors,
     sample_surface,
     temporal_iou,
+    trajectory_errors,
 )
 
 
@@ -139,3 +141,26 @@ def test_surface_samples_follow_area_and_lie_on_the_mesh():
     assert np.all(points[:, 2] == 0)
     assert abs((points[:, 0] > 1).mean() - 0.75) < 0.02
     np.testing.assert_array_equal(points, sample_surface(vertices, faces, 20_000, seed=0))  # seeded
+
+
+def test_a_trajectory_in_another_world_is_aligned_back():
+    rng = np.random.default_rng(0)
+    truth = np.tile(np.eye(4), (20, 1, 1))
+    truth[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.3, (20, 3))).as_matrix()
+    truth[:, :3, 3] = rng.normal(0, 0.5, (20, 3))
+    other_world = np.eye(4)
+    other_world[:3, :3] = Rotation.from_euler("yx", [70, -20], degrees=True).as_matrix()
+    other_world[:3, 3] = [1.0, -2.0, 0.5]
+    estimate = other_world @ truth  # the same cameras, described in another world frame
+    dt, dr = trajectory_errors(align_trajectory(estimate, truth), truth)
+    assert dt.max() < 1e-9 and dr.max() < 1e-6
+
+
+def test_a_standing_camera_is_aligned_by_its_rotations():
+    """Camera centres all at one point say nothing about the world's rotation; the frames' rotations do."""
+    truth = np.tile(np.eye(4), (5, 1, 1))
+    truth[:, :3, :3] = Rotation.from_euler("y", np.arange(5)[:, None] * 10.0, degrees=True).as_matrix()
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    dt, dr = trajectory_errors(align_trajectory(turn @ truth, truth), truth)
+    assert dt.max() < 1e-12 and dr.max() < 1e-6
