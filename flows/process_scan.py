@@ -103,7 +103,7 @@ def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanCon
         The content of ``discovery.json``, plus ``objects`` (the records of ``objects.json``) when tracked.
     """
     if until not in STAGES:
-        raise ScanInputError("--until", f"stage {until!r} is not available yet; choose one of {', '.join(STAGES)}")
+        raise ScanInputError("--until", f"stage {until!r} is not available; choose one of {', '.join(STAGES)}")
     check_runner_options(runner, dask_address)  # bad runner options fail before any work
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)

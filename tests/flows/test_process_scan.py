@@ -62,8 +62,8 @@ def test_run_discovers_and_tracks_the_handled_object_and_caches_every_step(prefe
 
 
 def test_unknown_stage_is_a_one_line_error(tmp_path, small_r3d):
-    done = run_cli("run", small_r3d, "--out", tmp_path / "run", "--until", "tracking")
-    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "not available yet" in done.stderr
+    done = run_cli("run", small_r3d, "--out", tmp_path / "run", "--until", "meshing")
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "not available" in done.stderr
 
 
 def _write_bundlesdf(store: ScanStore, root):
