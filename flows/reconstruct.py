@@ -130,6 +130,7 @@ def reconstruct_objects(
     objects_ref = StoreRef(store=str(store_path), group="objects", fingerprint=store.root["objects"].attrs["input_fingerprint"])
     group = store.root.require_group(RECONSTRUCTION_GROUP)
     group.attrs.update({"step": RECONSTRUCTION_GROUP, "complete": False})
+    group.require_group("objects")  # made once here, not by parallel tasks racing to create their parent
     task_runner = make_task_runner(runner, dask_address, workers)
     refs = reconstruct_flow.with_options(task_runner=task_runner)(objects_ref, str(run_dir), list(object_ids), params)
     group.attrs.update({"objects": list(object_ids), "runner": runner})
