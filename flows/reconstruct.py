@@ -130,6 +130,7 @@ def reconstruct_objects(
     objects_ref = StoreRef(store=str(store_path), group="objects", fingerprint=store.root["objects"].attrs["input_fingerprint"])
     group = store.root.require_group(RECONSTRUCTION_GROUP)
     group.attrs.update({"step": RECONSTRUCTION_GROUP, "complete": False})
+    group.require_group("objects")  # made once here, not by parallel tasks racing to create their parent
     # recorded so that the run's timings can say whether anything was recomputed
     recomputed = [i for i in object_ids if not _is_current(store, Path(run_dir), i, object_fingerprint(objects_ref, i, str(run_dir), params))]
     task_runner = make_task_runner(runner, dask_address, workers)

@@ -158,8 +158,8 @@ def test_gt_arm_runs_with_the_true_arm(tmp_path):
 
 def test_unknown_stage_is_refused_before_any_run(evaluated, tmp_path):
     dataset, _, _ = evaluated
-    with pytest.raises(ScanInputError, match="--until: stage 'tracking' is not available"):
-        evaluate.fn(dataset, tmp_path / "r", until="tracking")
+    with pytest.raises(ScanInputError, match="--until: stage 'meshing' is not available"):
+        evaluate.fn(dataset, tmp_path / "r", until="meshing")
     assert not (tmp_path / "r").exists()
 
 
