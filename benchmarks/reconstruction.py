@@ -4,7 +4,7 @@ Tracking is isolated: every object's masks and tracker poses come from the groun
 ``pickscan_tasks.gt_objects``). Camera poses and arm masks come from discovery when ``RUNS/<scan>/scan.zarr``
 holds them (``pickscan run SCAN --out RUNS/<scan>``), else from the ground truth too (said in the output).
 
-    python benchmarks/reconstruction.py /tmp/bench/twice-s0 /tmp/bench/paper-1-s0 --runs /tmp/wt6runs [--repeats 3]
+    python benchmarks/reconstruction.py /tmp/bench/twice-s0 /tmp/bench/paper-1-s0 --runs /tmp/reconstruction-runs [--repeats 3]
         [--speedup] [--render DIR] [--set reconstruction.KEY=VALUE ...]
 
 Per object: two-way chamfer (cm) and F-score at 5 mm after aligning with the estimated pose and ICP, median
@@ -136,7 +136,7 @@ def speedup(store_path: Path, object_ids: list[str], params: ReconstructionParam
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("scans", nargs="+", type=Path)
-    parser.add_argument("--runs", type=Path, default=Path("/tmp/wt6runs"))
+    parser.add_argument("--runs", type=Path, default=Path("/tmp/reconstruction-runs"))
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--speedup", action="store_true")
     parser.add_argument("--speedup-only", action="store_true", help="skip the per-object accuracy table")

@@ -14,7 +14,7 @@ every surviving object's masks with the ground truth and prints the figures of i
 * frames/s per object: the tracker's own timing, frames / wall seconds of its task (objects run in parallel on
   the cores, and the machine may be shared) and frames / CPU seconds of its thread (one core's worth).
 
-    .venv/bin/python benchmarks/tracking.py /tmp/bench [--out /tmp/wt5runs] [--only twice-s0 ...] [--set arm.backend=gt]
+    .venv/bin/python benchmarks/tracking.py /tmp/bench [--out /tmp/tracking-runs] [--only twice-s0 ...] [--set arm.backend=gt]
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """Hand-made cases for the evaluation's scores (pickscan_tasks/evaluation.py), on stores written here the way
-ground truth (storage/ground_truth.py) and tracking/reconstruction (CONTRACT: objects.json, objects/<id>/mask
+ground truth (storage/ground_truth.py) and tracking and reconstruction (objects.json, objects/<id>/mask
 and poses, objects/<id>/mesh.ply) write them."""
 
 from __future__ import annotations
