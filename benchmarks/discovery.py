@@ -29,6 +29,7 @@ import numpy as np
 import zarr
 
 from pickscan_tasks.metrics import masks_iou, match_intervals, trajectory_errors
+from flows.evaluate import find_scans
 from storage.ground_truth import GroundTruth
 
 RUN = r"""
@@ -100,9 +101,7 @@ def main() -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="passed to pickscan run")
     args = parser.parse_args()
     out = args.out or args.dataset.parent / f"{args.dataset.name}-runs"
-    scans = sorted(p for p in args.dataset.iterdir() if (p / "gt.zarr").is_dir() and (p / "scan.r3d").is_file())
-    if args.only:
-        scans = [p for p in scans if p.name in args.only]
+    scans = find_scans(args.dataset, tuple(args.only) if args.only else None)
     extra = [x for o in args.overrides for x in ("--set", o)]
     print(f"cores: {len(os.sched_getaffinity(0))}; {len(scans)} scans; {time.strftime('%Y-%m-%d')}")
     header = f"{'scan':<14} {'frames':>6} {'static end':>11} {'tIoU per object':>22} {'spur':>4} {'arm IoU':>7} {'best IoU':>16} {'traj mm vio/ref':>15} {'steps f/s':>9} {'cmd f/s':>7} {'RSS MB':>6}"

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import zarr
 
+from flows.evaluate import find_scans
 from storage.ground_truth import GroundTruth
 
 #: A true object is visible in a frame when it covers at least this many pixels.
@@ -138,9 +139,7 @@ def main() -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="passed to pickscan run")
     args = parser.parse_args()
     out = args.out or args.dataset.parent / f"{args.dataset.name}-runs"
-    scans = sorted(p for p in args.dataset.iterdir() if (p / "gt.zarr").is_dir() and (p / "scan.r3d").is_file())
-    if args.only:
-        scans = [p for p in scans if p.name in args.only]
+    scans = find_scans(args.dataset, tuple(args.only) if args.only else None)
     extra = [x for o in args.overrides for x in ("--set", o)]
     print(f"cores: {len(os.sched_getaffinity(0))}; {len(scans)} scans; {time.strftime('%Y-%m-%d')}; overrides: {args.overrides or 'none'}")
     print(f"{'scan':<14} {'obj':>3} {'true object':<16} {'IoU inter':>9} {'IoU vis':>7} {'frames i/v':>11} {'wrong':>5} {'f/s':>6} {'f/cpu-s':>7}")
