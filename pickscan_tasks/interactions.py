@@ -152,11 +152,16 @@ def detect_interactions(
     return [(int(s) + offset, int(e) + offset) for s, e in zip(opens[keep], ends[keep])]
 
 
+def true_runs(flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(starts, stops)``: the runs of True in ``flags`` (T,) bool, as index arrays, stops exclusive, in order."""
+    edges = np.diff(np.concatenate(([0], np.asarray(flags, dtype=bool).astype(np.int8), [0])))
+    return np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+
+
 def long_runs(flags: np.ndarray, min_length: int) -> np.ndarray:
     """(T,) bool: the samples of ``flags`` (T,) bool that belong to a run of True at least ``min_length`` long."""
     flags = np.asarray(flags, dtype=bool)
-    edges = np.diff(np.concatenate(([0], flags.view(np.int8), [0])))
-    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    starts, stops = true_runs(flags)
     out = np.zeros(flags.shape, bool)
     for a, b in zip(starts, stops):
         if b - a >= max(1, min_length):
@@ -233,9 +238,8 @@ def select_best_frame(masks: np.ndarray, start: int, params: BestFrameParams) ->
     ious = consecutive_ious(masks)
     stable = ious > params.iou_threshold  # NaN compares False: two empty masks are never stable
     if stable.any():
-        edges = np.diff(np.concatenate(([0], stable.astype(np.int8), [0])))
-        firsts = np.flatnonzero(edges == 1)
-        lasts = np.flatnonzero(edges == -1) - 1
+        firsts, stops = true_runs(stable)
+        lasts = stops - 1
         k = int(np.argmax(lasts - firsts))  # first maximum: the earliest of equally long runs
         first, last = int(firsts[k]), int(lasts[k])
         pair = first + int(np.argmax(ious[first : last + 1]))  # the run's last pair included
