@@ -80,11 +80,10 @@ def _is_current(store: ScanStore, run_dir: Path, object_id: str, fingerprint: st
 
 
 @flow(name="reconstruct-objects", flow_run_name="reconstruct {object_ids}")
-def reconstruct_flow(objects_ref: StoreRef, run_dir: str, object_ids: list[str], params: ReconstructionParams = ReconstructionParams()) -> list[StoreRef]:
-    """Map :func:`reconstruct_object_task` over ``object_ids`` (the task runner is set by the caller)."""
-    store = ScanStore.open(Path(objects_ref.store), mode="r")
+def reconstruct_flow(objects_ref: StoreRef, run_dir: str, object_ids: list[str], stale: list[str], params: ReconstructionParams = ReconstructionParams()) -> list[StoreRef]:
+    """Map :func:`reconstruct_object_task` over ``object_ids`` (the task runner is set by the caller); the
+    ``stale`` ones (not current, see :func:`_is_current`) refresh their cache."""
     fingerprints = {i: object_fingerprint(objects_ref, i, run_dir, params) for i in object_ids}
-    stale = [i for i in object_ids if not _is_current(store, Path(run_dir), i, fingerprints[i])]
     current = [i for i in object_ids if i not in stale]
     futures = []  # pydantic models iterate over their fields: everything but the ids is unmapped
     for ids, refresh in ((stale, True), (current, False)):
@@ -131,10 +130,10 @@ def reconstruct_objects(
     group = store.root.require_group(RECONSTRUCTION_GROUP)
     group.attrs.update({"step": RECONSTRUCTION_GROUP, "complete": False})
     group.require_group("objects")  # made once here, not by parallel tasks racing to create their parent
-    # recorded so that the run's timings can say whether anything was recomputed
+    # also recorded, so that the run's timings can say whether anything was recomputed
     recomputed = [i for i in object_ids if not _is_current(store, Path(run_dir), i, object_fingerprint(objects_ref, i, str(run_dir), params))]
     task_runner = make_task_runner(runner, dask_address, workers)
-    refs = reconstruct_flow.with_options(task_runner=task_runner)(objects_ref, str(run_dir), list(object_ids), params)
+    refs = reconstruct_flow.with_options(task_runner=task_runner)(objects_ref, str(run_dir), list(object_ids), recomputed, params)
     group.attrs.update({"objects": list(object_ids), "recomputed": recomputed, "runner": runner})
     group.attrs["complete"] = True
     return refs
