@@ -245,26 +245,32 @@ def near_points(points: np.ndarray, reference: np.ndarray, radius: float) -> np.
     return out
 
 
-def learn_colour_model(
+#: A colour is new to the scene when fewer than this share of the scene samples fall in its bin (a uniform
+#: spread over the 8192 bins of the default model would give 1.2e-4 each).
+NOVEL_SCENE_PROBABILITY = 1e-4
+
+
+def scene_and_arm_samples(
     rgb_learn: np.ndarray,
     arm_learn: np.ndarray,
     rgb_scene: np.ndarray,
-    bins: int,
     objects_rgb: np.ndarray | None = None,
     max_pixels: int = 400_000,
     seed: int = 0,
-) -> ColourModel:
-    """Learn the colour model from frames whose arm pixels are known.
+) -> tuple[np.ndarray, np.ndarray]:
+    """The two classes' colour samples from frames whose arm pixels are known.
 
     Args:
         rgb_learn: (n,h,w,3) frames right after the arm's entry.
         arm_learn: (n,h,w) bool: their border-connected in-front-of-the-scene pixels (the arm).
         rgb_scene: (m,h,w,3) static-phase frames (the scene, objects included).
-        bins: levels per chroma channel.
         objects_rgb: (N,3) pixels of static things in front of the scene (objects the cloud missed); they make
             up :data:`OBJECT_SHARE` of the scene samples, since a table's thousands of pixels would otherwise
             drown the colours of the few objects the hand will hold.
         max_pixels: random subsample size per class (seeded).
+
+    Returns:
+        (arm, scene): (N,3) and (M,3) uint8 pixels.
     """
     rng = np.random.default_rng(seed)
 
@@ -279,7 +285,30 @@ def learn_colour_model(
         scene_px = np.concatenate([sample(scene_px, max_pixels - n_objects), sample(objects_rgb, n_objects)])
     else:
         scene_px = sample(scene_px, min(len(scene_px), max_pixels))
-    return ColourModel.learn(arm_px, scene_px, bins)
+    return arm_px, scene_px
+
+
+def later_arm_colours(region_rgb: np.ndarray, first: ColourModel, scene_rgb: np.ndarray) -> np.ndarray:
+    """The pixels of later arm-like regions whose colours may be learned as the arm's.
+
+    After the first seconds, what is in front of the scene and reaches the border is the arm plus, at times, a
+    held object. The object was on the table through the static phase, so its colours are the scene's; the
+    parts of the arm the first seconds did not show (a sleeve that enters after the hand) are new to the scene.
+    A pixel is kept when the first model already calls it arm (log-odds >= 0) or its colour is new to the
+    scene (:data:`NOVEL_SCENE_PROBABILITY`).
+
+    Args:
+        region_rgb: (N,3) uint8 pixels of the later frames' border-connected in-front regions.
+        first: the model learned from the first seconds.
+        scene_rgb: (M,3) uint8 scene samples that model was learned against.
+
+    Returns:
+        (K,3) uint8, K <= N.
+    """
+    size = first.log_odds.size
+    scene_share = np.bincount(colour_bins(scene_rgb, first.bins).ravel(), minlength=size) / max(len(scene_rgb), 1)
+    b = colour_bins(region_rgb, first.bins)
+    return region_rgb[(first.log_odds[b] >= 0) | (scene_share[b] < NOVEL_SCENE_PROBABILITY)]
 
 
 @dataclass
@@ -312,11 +341,14 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
     T = store.num_frames
     if static_end >= T:
         return NoArm()
-    # Learning frames are sampled at about LEARN_FPS; the persistence references lie on the same grid, so
-    # each frame's "in front of the scene" points are computed once.
+    # Learning frames are sampled at about LEARN_FPS, later frames at params.later_fps; the persistence
+    # references lie on the same grid, so each frame's "in front of the scene" points are computed once.
     step = max(1, int(round(store.fps / LEARN_FPS)))
     lag = step * max(1, int(round(PERSISTENCE_S * store.fps / step)))
-    learn = range(static_end, min(T, static_end + max(1, int(round(params.learn_s * store.fps)))), step)
+    learn_end = min(T, static_end + max(1, int(round(params.learn_s * store.fps))))
+    learn = list(range(static_end, learn_end, step))
+    later_step = lag * max(1, int(round(store.fps / max(params.later_fps, 1e-9) / lag)))
+    later = [f for f in range(static_end, T, later_step) if f >= learn_end] if params.later_fps > 0 else []
     grid = load_grid(store)
     poses = np.asarray(store.root["poses"]["refined"][...])
     h, w = store.frame_size
@@ -330,9 +362,10 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
             in_front[f] = (points, occluders(points, poses[f][:3, 3], grid, rho))
         return in_front[f]
 
-    masks, objects = [], []
     arm_of: dict[int, np.ndarray] = {}
-    for f in learn:
+
+    def arm_region(f: int) -> tuple[np.ndarray, np.ndarray]:
+        """(arm-like region, persistent in-front pixels) of frame f."""
         points, occluder = occluding(f)
         # Things in front of the known scene that were already there PERSISTENCE_S earlier are not the arm,
         # which moves: they are objects the initial cloud missed (dark ones lose their LiDAR depth, at random
@@ -347,11 +380,22 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
                 g_occluder = g_occluder & ~arm_of[g]
             reference.append(g_points[g_occluder])
         persistent = occluder & near_points(points, np.concatenate(reference), rho)
-        objects.append(rgb[f][persistent])  # ... and their colours are the scene's, weighted up
         arm_of[f] = arm_learning_mask(occluder & ~persistent, np.asarray(distance[f], np.float32), min_area)
-        masks.append(arm_of[f])
+        return arm_of[f], persistent
+
+    masks, objects = [], []
+    for f in learn:
+        region, persistent = arm_region(f)
+        masks.append(region)
+        objects.append(rgb[f][persistent])  # static things the cloud missed: their colours are the scene's
     scene_frames = np.unique(np.linspace(0, max(0, static_end - 1), num=min(static_end, 20)).astype(int))
-    model = learn_colour_model(rgb.get_orthogonal_selection((np.asarray(learn),)), np.stack(masks), rgb.get_orthogonal_selection((scene_frames,)), params.color_bins, objects_rgb=np.concatenate(objects))
+    arm_px, scene_px = scene_and_arm_samples(
+        rgb.get_orthogonal_selection((np.asarray(learn),)), np.stack(masks), rgb.get_orthogonal_selection((scene_frames,)), objects_rgb=np.concatenate(objects)
+    )
+    model = ColourModel.learn(arm_px, scene_px, params.color_bins)
+    if later:
+        later_px = np.concatenate([rgb[f][arm_region(f)[0]] for f in later])
+        model = ColourModel.learn(np.concatenate([arm_px, later_arm_colours(later_px, model, scene_px)]), scene_px, params.color_bins)
     return AppearanceSegmenter(model, static_end, rho, params)
 
 
