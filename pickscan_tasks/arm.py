@@ -20,7 +20,7 @@ import numpy as np
 from prefect import task
 from scipy.spatial import cKDTree
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, for_each_chunk, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, FramesInOrder, StoreRef, for_each_chunk, writing_step
 from pickscan_tasks.config import ArmParams
 from pickscan_tasks.initial_cloud import load_grid, world_points
 from pickscan_tasks.moving import occluders
@@ -234,14 +234,18 @@ def arm_learning_mask(occluder: np.ndarray, distance: np.ndarray, min_area: int)
     return keep[labels] & occluder
 
 
-def near_points(points: np.ndarray, reference: np.ndarray, radius: float) -> np.ndarray:
-    """(h,w) bool: pixels whose point (h,w,3, NaN allowed) lies within ``radius`` of some (M,3) reference point."""
+def near_points(points: np.ndarray, where: np.ndarray, reference: np.ndarray, radius: float) -> np.ndarray:
+    """(h,w) bool: the ``where`` pixels whose point (h,w,3, NaN allowed) lies within ``radius`` of some (M,3)
+    reference point; False elsewhere."""
     out = np.zeros(points.shape[:2], bool)
-    ok = np.isfinite(points).all(axis=2)
+    pixels = np.flatnonzero(where.reshape(-1))
+    query = points.reshape(-1, 3)[pixels]
+    ok = np.isfinite(query).all(axis=1)
     if len(reference) == 0 or not ok.any():
         return out
-    d, _ = cKDTree(reference).query(points[ok], distance_upper_bound=radius)
-    out[ok] = np.isfinite(d)
+    # an unbalanced tree builds several times faster, and the queries stay exact
+    d, _ = cKDTree(reference, balanced_tree=False, compact_nodes=False).query(query[ok], distance_upper_bound=radius)
+    out.reshape(-1)[pixels[ok]] = np.isfinite(d)
     return out
 
 
@@ -353,16 +357,15 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
     poses = np.asarray(store.root["poses"]["refined"][...])
     h, w = store.frame_size
     min_area = int(round(params.min_area_fraction * h * w))
-    depth, distance, rgb = store.input["depth"], store.root["moving"]["distance"], store.input["rgb"]
+    depth, distance, rgb = (FramesInOrder(a) for a in (store.input["depth"], store.root["moving"]["distance"], store.input["rgb"]))
     in_front: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    arm_of: dict[int, np.ndarray] = {}
 
     def occluding(f: int) -> tuple[np.ndarray, np.ndarray]:
         if f not in in_front:
             points = world_points(depth[f], store.K, poses[f], depth_trunc)
             in_front[f] = (points, occluders(points, poses[f][:3, 3], grid, rho))
         return in_front[f]
-
-    arm_of: dict[int, np.ndarray] = {}
 
     def arm_region(f: int) -> tuple[np.ndarray, np.ndarray]:
         """(arm-like region, persistent in-front pixels) of frame f."""
@@ -379,18 +382,22 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
             if g in arm_of:
                 g_occluder = g_occluder & ~arm_of[g]
             reference.append(g_points[g_occluder])
-        persistent = occluder & near_points(points, np.concatenate(reference), rho)
+        persistent = near_points(points, occluder, np.concatenate(reference), rho)
         arm_of[f] = arm_learning_mask(occluder & ~persistent, np.asarray(distance[f], np.float32), min_area)
+        for g in [g for g in in_front if g < f - PERSISTENCE_FRAMES * lag]:  # no later frame looks back this far
+            del in_front[g]
+            arm_of.pop(g, None)
         return arm_of[f], persistent
 
-    masks, objects = [], []
+    masks, objects, learn_rgb = [], [], []
     for f in learn:
         region, persistent = arm_region(f)
         masks.append(region)
+        learn_rgb.append(rgb[f])
         objects.append(rgb[f][persistent])  # static things the cloud missed: their colours are the scene's
     scene_frames = np.unique(np.linspace(0, max(0, static_end - 1), num=min(static_end, 20)).astype(int))
     arm_px, scene_px = scene_and_arm_samples(
-        rgb.get_orthogonal_selection((np.asarray(learn),)), np.stack(masks), rgb.get_orthogonal_selection((scene_frames,)), objects_rgb=np.concatenate(objects)
+        np.stack(learn_rgb), np.stack(masks), store.input["rgb"].get_orthogonal_selection((scene_frames,)), objects_rgb=np.concatenate(objects)
     )
     model = ColourModel.learn(arm_px, scene_px, params.color_bins)
     if later:

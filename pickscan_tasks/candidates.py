@@ -217,6 +217,13 @@ def choose_blob(labels: np.ndarray, count: int, points: np.ndarray, fingertips: 
     return BlobChoice(int(np.argmin(mean_d)) + 1, float(best))
 
 
+def _squared_gap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(h,w) squared distances between two (h,w,3) point images, NaN where either has no point; per coordinate,
+    since a sum over a length-3 last axis is several times slower."""
+    d = a - b
+    return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+
+
 def depth_edges(points: np.ndarray, max_gap: float) -> np.ndarray:
     """(h,w) bool: pixels whose point is more than ``max_gap`` metres from the point of a 4-neighbour.
 
@@ -226,8 +233,8 @@ def depth_edges(points: np.ndarray, max_gap: float) -> np.ndarray:
     h, w, _ = points.shape
     edge = np.zeros((h, w), bool)
     with np.errstate(invalid="ignore"):
-        gx = np.sqrt(((points[:, 1:] - points[:, :-1]) ** 2).sum(axis=2)) > max_gap
-        gy = np.sqrt(((points[1:] - points[:-1]) ** 2).sum(axis=2)) > max_gap
+        gx = _squared_gap(points[:, 1:], points[:, :-1]) > max_gap * max_gap
+        gy = _squared_gap(points[1:], points[:-1]) > max_gap * max_gap
     edge[:, 1:] |= gx
     edge[:, :-1] |= gx
     edge[1:] |= gy
@@ -305,7 +312,7 @@ def edge_neighbours(blob: np.ndarray, allowed: np.ndarray, points: np.ndarray, m
             a, b = [slice(None)] * 2, [slice(None)] * 2
             a[axis], b[axis] = slice(0, n - 1), slice(1, n)
             a, b = tuple(a), tuple(b)
-            close = np.sqrt(((points[a] - points[b]) ** 2).sum(axis=2)) <= max_gap
+            close = _squared_gap(points[a], points[b]) <= max_gap * max_gap
             out[a] |= blob[b] & allowed[a] & close  # the pixel before a blob pixel
             out[b] |= blob[a] & allowed[b] & close  # the pixel after one
     return out & ~blob

@@ -103,3 +103,23 @@ def for_each_chunk(store: ScanStore, work, start: int = 0, stop: int | None = No
     with ThreadPoolExecutor(workers or default_workers(), thread_name_prefix="chunk") as pool:
         for future in [pool.submit(work, a, b) for a, b in ranges]:
             future.result()
+
+
+class FramesInOrder:
+    """Single frames of a (T, ...) zarr array, for frames visited mostly in increasing order.
+
+    Reading one frame from zarr decompresses its whole chunk; this keeps the last chunk read, so a pass over
+    sparse frames decompresses each chunk once instead of once per frame.
+    """
+
+    def __init__(self, array: zarr.Array) -> None:
+        self.array = array
+        self.chunk = int(array.chunks[0])
+        self.start = -1
+        self.block: np.ndarray | None = None
+
+    def __getitem__(self, f: int) -> np.ndarray:
+        start = f - f % self.chunk
+        if start != self.start:
+            self.block, self.start = np.asarray(self.array[start : start + self.chunk]), start
+        return self.block[f - start]

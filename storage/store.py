@@ -22,6 +22,7 @@ from __future__ import annotations
 import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import cached_property
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
@@ -145,15 +146,17 @@ class ScanStore:
     def input(self) -> zarr.Group:
         return self.root[INPUT_GROUP]
 
-    @property
+    # The input's geometry is fixed once the store exists and read in per-frame loops (reading K from zarr
+    # took 2 ms, as long as back-projecting the frame), so it is read once per ScanStore object.
+    @cached_property
     def chunk_frames(self) -> int:
         return int(self.root.attrs["chunk_frames"])
 
-    @property
+    @cached_property
     def num_frames(self) -> int:
         return int(self.input["depth"].shape[0])
 
-    @property
+    @cached_property
     def frame_size(self) -> tuple[int, int]:
         """(h, w) of the working resolution."""
         _, h, w = self.input["depth"].shape
@@ -161,6 +164,11 @@ class ScanStore:
 
     @property
     def K(self) -> np.ndarray:
+        """(3,3) float64 intrinsics of the working resolution (a copy: callers may change it)."""
+        return self._intrinsics.copy()
+
+    @cached_property
+    def _intrinsics(self) -> np.ndarray:
         return np.asarray(self.input["K"][...])
 
     @property
@@ -171,7 +179,7 @@ class ScanStore:
     def timestamps(self) -> np.ndarray:
         return np.asarray(self.input["timestamps"][...])
 
-    @property
+    @cached_property
     def fps(self) -> float:
         return float(self.input.attrs["fps"])
 

@@ -79,7 +79,7 @@ def test_near_points():
     pts = np.full((2, 2, 3), np.nan, np.float32)
     pts[0, 0] = (0, 0, 1)
     pts[1, 1] = (1, 0, 1)
-    out = near_points(pts, np.array([[0.01, 0, 1.0]], np.float32), 0.02)
+    out = near_points(pts, np.ones(pts.shape[:2], bool), np.array([[0.01, 0, 1.0]], np.float32), 0.02)
     assert out.tolist() == [[True, False], [False, False]]
 
 
