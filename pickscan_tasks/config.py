@@ -264,10 +264,16 @@ class InteractionParams(Section):
 
 
 class BestFrameParams(Section):
-    """The best frame of each interaction: highest consecutive-frame IoU in the longest stable run."""
+    """The best frame of each interaction, among its stable frames (consecutive-frame IoU above a threshold)."""
 
     iou_threshold: float = Field(0.75, ge=0, le=1)
     """Consecutive candidate masks with IoU above this are stable (reference: 0.75)."""
+
+    rule: Literal["largest_stable", "longest_run"] = "largest_stable"
+    """``largest_stable``: the stable frame with the largest candidate mask. ``longest_run`` (the reference): the
+    highest-IoU frame of the longest stable run, which is usually the grasp, when the fingers still cover the
+    object and it has not moved (best-frame IoU with the true mask on twice s0 and paper-2 s0, 6 objects:
+    longest_run 0.59-0.94, mean 0.80; largest_stable 0.83-0.87, mean 0.85)."""
 
 
 class EvaluationParams(Section):

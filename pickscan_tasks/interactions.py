@@ -203,8 +203,8 @@ class BestFrame:
     Attributes:
         frame: capture index of the best frame.
         stable: whether it lies in a stable run (consecutive-mask IoU above the threshold).
-        run: ``(first, last)`` capture indices of the longest stable run, as the later frames of its first and
-            last pairs; None when not stable.
+        run: ``(first, last)`` capture indices of the stable run holding the best frame, as the later frames of
+            its first and last pairs; None when not stable.
         iou: the IoU of the best frame with its predecessor; NaN when it has none or both are empty.
     """
 
@@ -215,11 +215,15 @@ class BestFrame:
 
 
 def select_best_frame(masks: np.ndarray, start: int, params: BestFrameParams) -> BestFrame:
-    """The frame with the highest consecutive-frame IoU inside the longest stable run of an interaction.
+    """The best frame of an interaction, among its stable frames.
 
-    Pair f = (frame f, frame f+1) (local indices) is stable when its IoU > ``params.iou_threshold`` (strict).
-    The longest run of consecutive stable pairs wins (ties: the earliest); inside it, the pair with the highest
-    IoU (ties: the earliest), all pairs of the run included; the best frame is that pair's later frame.
+    Pair f = (frame f, frame f+1) (local indices) is stable when its IoU > ``params.iou_threshold`` (strict);
+    a pair's frame is its later frame. By ``params.rule``:
+
+    * ``largest_stable``: the stable pair whose later frame has the largest mask (ties: the earliest);
+    * ``longest_run`` (the reference): the longest run of consecutive stable pairs (ties: the earliest), and
+      inside it the pair with the highest IoU (ties: the earliest), all pairs of the run included.
+
     Without a stable pair: the later frame of the highest-IoU pair, flagged ``stable=False``; if no pair has an
     IoU (all masks empty, or a single frame), the frame with the largest mask (ties: the earliest).
 
@@ -237,18 +241,22 @@ def select_best_frame(masks: np.ndarray, start: int, params: BestFrameParams) ->
     start = int(start)
     ious = consecutive_ious(masks)
     stable = ious > params.iou_threshold  # NaN compares False: two empty masks are never stable
+    areas = np.count_nonzero(masks.reshape(masks.shape[0], -1), axis=1)
     if stable.any():
         firsts, stops = true_runs(stable)
         lasts = stops - 1
-        k = int(np.argmax(lasts - firsts))  # first maximum: the earliest of equally long runs
-        first, last = int(firsts[k]), int(lasts[k])
-        pair = first + int(np.argmax(ious[first : last + 1]))  # the run's last pair included
-        run = (start + first + 1, start + last + 1)
+        if params.rule == "largest_stable":
+            pairs = np.flatnonzero(stable)
+            pair = int(pairs[np.argmax(areas[pairs + 1])])  # first maximum: the earliest
+            k = int(np.searchsorted(firsts, pair, side="right")) - 1  # the run holding that pair
+        else:
+            k = int(np.argmax(lasts - firsts))  # first maximum: the earliest of equally long runs
+            pair = int(firsts[k]) + int(np.argmax(ious[firsts[k] : lasts[k] + 1]))  # the run's last pair included
+        run = (start + int(firsts[k]) + 1, start + int(lasts[k]) + 1)
         return BestFrame(frame=start + pair + 1, stable=True, run=run, iou=float(ious[pair]))
     if np.isfinite(ious).any():
         pair = int(np.nanargmax(ious))
         return BestFrame(frame=start + pair + 1, stable=False, run=None, iou=float(ious[pair]))
-    areas = np.count_nonzero(masks.reshape(masks.shape[0], -1), axis=1)
     return BestFrame(frame=start + int(np.argmax(areas)), stable=False, run=None, iou=float("nan"))
 
 

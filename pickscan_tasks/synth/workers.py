@@ -92,6 +92,7 @@ class OrderedMap:
         self._next_task = 0
         self._consumed = 0
         self._closed = False
+        self._started = False  # before the workers start: close() reads it if one fails to
         try:
             for i in range(max(1, int(workers))):
                 self.pool.append(_Worker(ctx, i, init, work))
@@ -100,7 +101,6 @@ class OrderedMap:
             raise
         self._receiver = threading.Thread(target=self._receive, name="pickscan-synth-results", daemon=True)
         self._receiver.start()
-        self._started = False
 
     def start(self, init_arg: Any, tasks: Sequence[Any]) -> OrderedMap:
         """Send ``init_arg`` to every worker and queue ``tasks``; returns self, to iterate."""

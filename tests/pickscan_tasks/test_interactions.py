@@ -252,7 +252,8 @@ def prefix_masks(sizes) -> np.ndarray:
     return masks
 
 
-THRESHOLD = BestFrameParams()  # 0.75
+THRESHOLD = BestFrameParams(rule="longest_run")  # 0.75, the reference's rule
+LARGEST = BestFrameParams()  # 0.75, largest_stable
 
 
 def test_longest_run_tie_goes_to_earliest_and_its_last_pair_counts():
@@ -299,6 +300,22 @@ def test_all_empty_masks_and_single_frame():
     assert (best.frame, best.stable, best.run) == (30, False, None) and math.isnan(best.iou)
     with pytest.raises(ValueError):
         select_best_frame(np.zeros((0, 2, 2), bool), 0, THRESHOLD)
+
+
+def test_largest_stable_takes_the_biggest_mask_of_any_stable_pair():
+    # pair IoUs .9 .9 | .5 | .956 .953 .976 1.0: frame 1 (100 px) is the largest stable frame, although the
+    # longest run is the later one
+    masks = prefix_masks([90, 100, 90, 45, 43, 41, 40, 40])
+    best = select_best_frame(masks, 10, LARGEST)
+    assert best == BestFrame(frame=11, stable=True, run=(11, 12), iou=0.9)
+    assert select_best_frame(masks, 10, THRESHOLD).frame == 17  # the reference: the 4-pair run's 1.0
+
+
+def test_largest_stable_ties_go_to_the_earliest_and_unstable_frames_never_win():
+    # sizes 100 20 | 80 80 | 10 80 80: pairs .2 .25 1.0 .125 .125 1.0 -> frames 3 and 6 tie at 80 px; the
+    # 100-px frame 0 is the earlier frame of an unstable pair only
+    best = select_best_frame(prefix_masks([100, 20, 80, 80, 10, 80, 80]), 0, LARGEST)
+    assert best == BestFrame(frame=3, stable=True, run=(3, 3), iou=1.0)
 
 
 def test_best_frame_is_frozen():
