@@ -11,14 +11,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import cv2
+import edt
 import numpy as np
 import torch
 from prefect import task
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, camera_poses, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, FramesInOrder, StoreRef, camera_poses, writing_step
 from pickscan_tasks.config import InitialCloudParams
+from storage.capture import default_workers
 from storage.errors import ScanInputError
 from storage.geometry import unit_rays
 from storage.store import ScanStore
@@ -146,7 +147,7 @@ class DistanceGrid:
         ijk = np.rint((points - lo) / cell).astype(np.int64)
         occupied = np.zeros(tuple(shape), bool)
         occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
-        values = ndimage.distance_transform_edt(~occupied, sampling=cell).astype(np.float32)
+        values = edt.edt(~occupied, anisotropy=(cell, cell, cell), black_border=False, parallel=default_workers()).astype(np.float32, copy=False)
         near = np.flatnonzero(values.reshape(-1) <= band + cell)
         centres = np.stack(np.unravel_index(near, values.shape), axis=1) * cell + lo
         exact, _ = cKDTree(points).query(centres, workers=-1)
@@ -204,9 +205,9 @@ def initial_cloud_task(static: StoreRef, camera: StoreRef, params: InitialCloudP
     with writing_step(static.store, "initial_cloud", params.model_dump(mode="json"), fingerprint) as (store, group, attrs):
         end = int(store.root["static"].attrs["static_end_frame"])
         stop = max(1, end - int(round(guard_s * store.fps)))
-        depth = store.input["depth"]
-        conf = store.input["confidence"] if "confidence" in store.input else None
-        points = fuse_static_cloud(lambda i: depth[i], camera_poses(store), store.K, stop, store.fps, params, (lambda i: conf[i]) if conf is not None else None)
+        depth = FramesInOrder(store.input["depth"])
+        conf = FramesInOrder(store.input["confidence"]) if "confidence" in store.input else None
+        points = fuse_static_cloud(depth.__getitem__, camera_poses(store), store.K, stop, store.fps, params, conf.__getitem__ if conf is not None else None)
         if len(points) == 0:
             raise ScanInputError(store.path, "the static phase has no depth to build the initial cloud from", 0)
         grid = DistanceGrid.build(points, params.voxel_m, params.grid_margin_m, params.max_grid_cells)
