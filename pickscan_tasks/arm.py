@@ -345,14 +345,15 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
     T = store.num_frames
     if static_end >= T:
         return NoArm()
-    # Learning frames are sampled at about LEARN_FPS, later frames at params.later_fps; the persistence
-    # references lie on the same grid, so each frame's "in front of the scene" points are computed once.
+    # Learning frames are sampled at about LEARN_FPS with persistence references PERSISTENCE_S apart, later
+    # frames at params.later_fps with references one later frame apart: each set of references lies on its
+    # frames' grid, so each frame's "in front of the scene" points are computed once.
     step = max(1, int(round(store.fps / LEARN_FPS)))
     lag = step * max(1, int(round(PERSISTENCE_S * store.fps / step)))
     learn_end = min(T, static_end + max(1, int(round(params.learn_s * store.fps))))
     learn = list(range(static_end, learn_end, step))
-    later_step = lag * max(1, int(round(store.fps / max(params.later_fps, 1e-9) / lag)))
-    later = [f for f in range(static_end, T, later_step) if f >= learn_end] if params.later_fps > 0 else []
+    later_lag = lag * max(1, int(round(store.fps / max(params.later_fps, 1e-9) / lag)))
+    later = [f for f in range(static_end, T, later_lag) if f >= learn_end] if params.later_fps > 0 else []
     grid = load_grid(store)
     poses = np.asarray(store.root["poses"]["refined"][...])
     h, w = store.frame_size
@@ -367,8 +368,8 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
             in_front[f] = (points, occluders(points, poses[f][:3, 3], grid, rho))
         return in_front[f]
 
-    def arm_region(f: int) -> tuple[np.ndarray, np.ndarray]:
-        """(arm-like region, persistent in-front pixels) of frame f."""
+    def arm_region(f: int, lag: int) -> tuple[np.ndarray, np.ndarray]:
+        """(arm-like region, persistent in-front pixels) of frame f, references ``lag`` frames apart."""
         points, occluder = occluding(f)
         # Things in front of the known scene that were already there PERSISTENCE_S earlier are not the arm,
         # which moves: they are objects the initial cloud missed (dark ones lose their LiDAR depth, at random
@@ -384,14 +385,14 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
             reference.append(g_points[g_occluder])
         persistent = near_points(points, occluder, np.concatenate(reference), rho)
         arm_of[f] = arm_learning_mask(occluder & ~persistent, np.asarray(distance[f], np.float32), min_area)
-        for g in [g for g in in_front if g < f - PERSISTENCE_FRAMES * lag]:  # no later frame looks back this far
+        for g in [g for g in in_front if g < f - PERSISTENCE_FRAMES * max(lag, later_lag)]:  # nothing looks back this far
             del in_front[g]
             arm_of.pop(g, None)
         return arm_of[f], persistent
 
     masks, objects, learn_rgb = [], [], []
     for f in learn:
-        region, persistent = arm_region(f)
+        region, persistent = arm_region(f, lag)
         masks.append(region)
         learn_rgb.append(rgb[f])
         objects.append(rgb[f][persistent])  # static things the cloud missed: their colours are the scene's
@@ -401,7 +402,7 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
     )
     model = ColourModel.learn(arm_px, scene_px, params.color_bins)
     if later:
-        later_px = np.concatenate([rgb[f][arm_region(f)[0]] for f in later])
+        later_px = np.concatenate([rgb[f][arm_region(f, later_lag)[0]] for f in later])
         model = ColourModel.learn(np.concatenate([arm_px, later_arm_colours(later_px, model, scene_px)]), scene_px, params.color_bins)
     return AppearanceSegmenter(model, static_end, rho, params)
 

@@ -62,10 +62,11 @@ class ArmParams(Section):
     learn_s: float = Field(1.5, gt=0)
     """Seconds after the arm's entry whose moving, border-connected pixels teach the arm's colours."""
 
-    later_fps: float = Field(2.0, ge=0)
+    later_fps: float = Field(1.0, ge=0)
     """Rate at which the rest of the capture is sampled for arm colours the first seconds did not show (a
     sleeve that enters the view after the hand); those regions' colours that are new to the scene, or that the
-    first model already calls arm, join the arm's samples. 0 learns from the first seconds only."""
+    first model already calls arm, join the arm's samples. 0 learns from the first seconds only (twice s0:
+    arm IoU 0.12 without, 0.93 at 2 Hz)."""
 
     color_bins: int = Field(32, ge=4, le=64)
     """Bins per channel of the colour histograms of arm and scene."""
