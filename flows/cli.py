@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import os
@@ -26,9 +27,19 @@ class _HideBadInputTracebacks(logging.Filter):
         from storage.errors import ScanInputError
 
         exc = record.exc_info[1] if record.exc_info else None
-        if isinstance(exc, ScanInputError):
+        if isinstance(exc, ScanInputError) or _disk_full(exc) is not None:
             return False
-        return "ScanInputError" not in record.getMessage() and "StoreError" not in record.getMessage()
+        message = record.getMessage()
+        return not any(s in message for s in ("ScanInputError", "StoreError", "No space left on device"))
+
+
+def _disk_full(exc: BaseException | None) -> OSError | None:
+    """The "no space left on device" error in ``exc``'s chain (zarr and Prefect may wrap it), if any."""
+    while exc is not None:
+        if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
 
 
 @app.callback()
@@ -50,7 +61,8 @@ def _fail(message: str) -> None:
 
 
 def _run_guarded(fn, *args, **kwargs):
-    """Run a flow; bad input and bad configuration become one line on stderr and exit status 2."""
+    """Run a flow; bad input and bad configuration become one line on stderr and exit status 2, a full disk
+    one line and exit status 1 (what was being written is left incomplete, never marked complete)."""
     from pickscan_tasks.config import ConfigError
     from storage.errors import ScanInputError
 
@@ -63,6 +75,13 @@ def _run_guarded(fn, *args, **kwargs):
         return fn(*args, **kwargs)
     except (ScanInputError, ConfigError) as exc:
         _fail(str(exc))
+    except Exception as exc:
+        full = _disk_full(exc)
+        if full is None:
+            raise
+        where = f" writing {full.filename}" if full.filename else ""
+        err_console.print(f"[red]error:[/red] no space left on device{where}: free some space and run again (completed steps are reused)", highlight=False, soft_wrap=True)
+        raise typer.Exit(1) from None
 
 
 def _load(config: Optional[Path], overrides: list[str]):

@@ -88,3 +88,25 @@ def test_intrinsics_shortcut_is_validated(tmp_path):
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "expected four numbers" in done.stderr
     done = run_cli("ingest", KINECT5, "--out", tmp_path / "s.zarr", "--fps", "-3")
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "ingest.fps" in done.stderr
+
+
+def test_full_disk_is_one_line_and_exit_1(capsys):
+    import errno
+
+    import typer
+
+    from flows.cli import _run_guarded
+
+    def write_chunk():
+        try:
+            raise OSError(errno.ENOSPC, "No space left on device", "/runs/a/scan.zarr/input/rgb/c/62")
+        except OSError as exc:
+            raise KeyError("input/rgb/c/62") from exc  # as zarr wraps it
+
+    with pytest.raises(typer.Exit) as stopped:
+        _run_guarded(write_chunk)
+    assert stopped.value.exit_code == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no space left on device writing /runs/a/scan.zarr/input/rgb/c/62" in err
+    with pytest.raises(OSError):  # any other OS error is not hidden
+        _run_guarded(lambda: (_ for _ in ()).throw(OSError(errno.EACCES, "Permission denied")))
