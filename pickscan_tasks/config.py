@@ -263,6 +263,12 @@ class InteractionParams(Section):
     """An interaction ends when no arm is seen for this long (the hand left the view after putting the object
     down; the research code had no rule and merged the next interaction into this one)."""
 
+    start_after_last_close: bool = True
+    """An interaction starts right after the last sample that said "closed" before it opened, not at the sample
+    that opened it. A held object the hand hides leaves no candidate, so the samples between the grasp and the
+    object's first sight say neither open nor closed (lego-grid s0: a brick under the fingers opened 333 frames
+    after its true contact, temporal IoU 0.35). False: the reference's state machine."""
+
 
 class BestFrameParams(Section):
     """The best frame of each interaction, among its stable frames (consecutive-frame IoU above a threshold)."""

@@ -85,7 +85,9 @@ def detect_interactions(
     ``δ = d_static - d_object``. A two-state machine runs over δ: closed → open at a frame with
     ``δ > +hysteresis_m``, open → closed at a frame with ``δ < -hysteresis_m``; NaN and values within
     ``±hysteresis_m`` keep the state. An interaction opened at frame s and closed at frame c is ``(s, c - 1)``;
-    one still open at the end ends at the last frame whose δ is finite. Intervals separated by fewer than
+    one still open at the end ends at the last frame whose δ is finite. With ``params.start_after_last_close``
+    it starts instead right after the last decisive "closed" sample before s (when there is one): the
+    undecided samples before the opening belong to it, as those after it do until the close. Intervals separated by fewer than
     ``params.merge_gap_s`` seconds of frames are merged, then those lasting at least ``params.min_duration_s``
     (``(end - start + 1) / fps``) are kept.
 
@@ -137,8 +139,13 @@ def detect_interactions(
     value = event[at]
     # The state before each decisive sample is the previous decisive sample's value (closed before the first).
     before = np.concatenate(([-1], value[:-1]))
-    opens = at[(value == 1) & (before == -1)]
+    is_open = (value == 1) & (before == -1)
+    opens = at[is_open]
     closes = at[(value == -1) & (before == 1)]
+    if params.start_after_last_close:
+        # the decisive sample just before each opening sample is a close (or there is none: keep the opening)
+        previous = np.flatnonzero(is_open) - 1
+        opens = np.where(previous >= 0, at[np.maximum(previous, 0)] + 1, opens)
     # Opens and closes alternate, starting with an open; a trailing open ends at the last finite δ.
     ends = closes - 1
     if opens.size > closes.size:

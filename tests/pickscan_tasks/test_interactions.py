@@ -67,9 +67,10 @@ def test_median_filter_rejects_2d():
 # --- detect_interactions --------------------------------------------------------------------------------
 
 
-def raw(h: float = 0.1, min_duration_s: float = 0.0, merge_gap_s: float = 0.0) -> InteractionParams:
-    """No filtering and no merging, so δ is exactly d_static - d_object and every crossing counts."""
-    return InteractionParams(median_kernel=1, hysteresis_m=h, min_duration_s=min_duration_s, merge_gap_s=merge_gap_s)
+def raw(h: float = 0.1, min_duration_s: float = 0.0, merge_gap_s: float = 0.0, start_after_last_close: bool = False) -> InteractionParams:
+    """No filtering and no merging, so δ is exactly d_static - d_object and every crossing counts; by default
+    interactions start at their opening sample (the reference's state machine)."""
+    return InteractionParams(median_kernel=1, hysteresis_m=h, min_duration_s=min_duration_s, merge_gap_s=merge_gap_s, start_after_last_close=start_after_last_close)
 
 
 def detect(delta, params: InteractionParams, fps: float = 1.0, first_frame: int = 0):
@@ -126,6 +127,26 @@ def test_out_of_reach_samples_close_but_never_open():
     assert detect_interactions(d_static, d_object, 1.0, params, reach_m=0.1) == [(1, 3), (6, 6)]
     # without the reach every out-of-reach sample is a close (δ = -inf would be decisive), with it not:
     assert detect_interactions(d_static, d_object, 1.0, params, reach_m=0.1) != detect_interactions(d_static, np.where(np.isinf(d_object), 1.0, d_object), 1.0, params)
+
+
+def test_start_after_last_close_takes_the_undecided_samples_before_an_opening():
+    # decisive: 0 close, 4 open, 8 close, 10 open; 1..3 and 9 are undecided (inside the band or NaN)
+    delta = [-1, 0.05, NAN, 0.08, 0.5, 0.05, -0.05, 0.09, -0.5, NAN, 0.5]
+    assert detect(delta, raw(0.1)) == [(4, 7), (10, 10)]
+    assert detect(delta, raw(0.1, start_after_last_close=True)) == [(1, 7), (9, 10)]
+    # an opening with no decisive sample before it keeps its start
+    assert detect([NAN, 0.05, 0.5, -0.5], raw(0.1, start_after_last_close=True)) == [(2, 2)]
+
+
+def test_start_after_last_close_follows_out_of_reach_and_absent_hand_closes():
+    # a hand holding an object it hides: out of reach (no candidate) but far from the scene is undecided
+    inf = math.inf
+    d_static = np.array([0.03, 0.20, 0.20, 0.20, 0.20, 0.20])
+    d_object = np.array([inf, inf, inf, inf, 0.02, 0.02])
+    params = raw(0.005, start_after_last_close=True)
+    assert detect_interactions(d_static, d_object, 1.0, params, reach_m=0.1) == [(1, 5)]  # frame 0 closed it
+    hand = np.array([1, 0, 0, 1, 1, 1], bool)  # 2 s without a hand is a close (hand_absent_s 0.5 at 1 fps)
+    assert detect_interactions(d_static, d_object, 1.0, params, hand_present=hand, reach_m=0.1) == [(3, 5)]
 
 
 def test_hand_absent_long_enough_closes():
