@@ -98,8 +98,8 @@ def write_oracle_seeds(inp: StoreRef, gt_path: str, fingerprint: str) -> StoreRe
 
     Group content: ``mask`` (S,h,w) bool, seed i's true mask; attribute ``seeds``, a list of
     ``{"id", "object", "name", "interaction_ids", "start", "end", "best_frame", "visible_px"}`` where ``id`` is the
-    row of ``mask`` rendered as a string and ``best_frame`` the clearest frame (the fields tracking takes from
-    discovery's best frames).
+    row of ``mask`` (the tracked object's id) and ``best_frame`` the clearest frame (the fields tracking takes
+    from discovery's best frames, see ``pickscan_tasks.tracking.read_seeds``).
     """
     truth = GroundTruth.open(gt_path)
     with writing_step(inp.store, STEP, {"gt_path": str(gt_path)}, fingerprint) as (store, group, extra):
@@ -111,7 +111,7 @@ def write_oracle_seeds(inp: StoreRef, gt_path: str, fingerprint: str) -> StoreRe
         if seeds:
             masks[...] = np.stack([s.mask for s in seeds])
         extra["seeds"] = [
-            {"id": str(i), "object": s.object, "name": truth.object_names[s.object], "interaction_ids": s.interaction_ids,
+            {"id": i, "object": s.object, "name": truth.object_names[s.object], "interaction_ids": s.interaction_ids,
              "start": s.start, "end": s.end, "best_frame": s.frame, "visible_px": s.visible_px}
             for i, s in enumerate(seeds)
         ]

@@ -2,9 +2,10 @@
 
 The object is rigid, the camera poses are known and the object only moves while a hand touches it. So:
 
-* **seed**: the best frame's candidate mask, lifted to world points, defines the object frame (origin at their
-  centroid, axes parallel to the world's, metres: ``poses[best_frame]`` is a pure translation) and the first
-  model (points in that frame, on a voxel grid);
+* **seed**: the seed mask (the best frame's candidate mask; the true mask for the ``oracle-mask`` baseline),
+  lifted to world points, defines the object frame (origin at their centroid, axes parallel to the world's,
+  metres: ``poses[best_frame]`` is a pure translation) and the first model (points in that frame, on a voxel
+  grid);
 * **interaction**: from the best frame forwards to the interaction's end and backwards to its start, the
   object's pose is tracked frame to frame by projective point-to-plane ICP of the model's visible points
   against the depth (arm pixels excluded), predicted with constant velocity; each frame's candidate mask near
@@ -41,6 +42,7 @@ from scipy.spatial.transform import Rotation
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
+from pickscan_tasks.oracle import STEP as ORACLE_STEP
 from storage.geometry import invert_rigid, unit_rays
 from storage.store import ScanStore
 
@@ -61,12 +63,14 @@ HUBER_M = 0.005
 
 @dataclass(frozen=True)
 class TrackSeed:
-    """Where an object is known: its interaction and best frame (capture indices, inclusive)."""
+    """Where an object is known: its interaction and best frame (capture indices, inclusive) and its (h,w) bool
+    mask in that frame (discovery's candidate mask there, or the ``oracle-mask`` baseline's true mask)."""
 
     id: int
     start: int
     end: int
     best_frame: int
+    mask: np.ndarray
 
 
 @dataclass
@@ -506,12 +510,12 @@ class GeometricTracker:
 
     # ---------------------------------------------------------------- passes
     def _seed(self, video: VideoSource, seed: TrackSeed) -> tuple[ObjectModel, np.ndarray | None]:
-        """Model and origin (world centroid of the best frame's candidate points; None without any)."""
+        """Model and origin (world centroid of the seed mask's points in the best frame; None without any)."""
         p = self.params
         frame = video.frame(seed.best_frame)
         pts = camera_points(frame.depth, video.K)
         normals = image_normals(pts)
-        sel = frame.candidate & np.isfinite(pts[..., 2])
+        sel = seed.mask & np.isfinite(pts[..., 2])
         model = ObjectModel(p.model_voxel_m, p.model_min_views)
         if sel.sum() < 3:
             return model, None
@@ -520,7 +524,7 @@ class GeometricTracker:
         origin = world.mean(axis=0)
         obj = world - origin
         # flying pixels at the mask's edge stay out of the model (they still count for the centroid: the convention)
-        core = cv2.erode(frame.candidate.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)[sel]
+        core = cv2.erode(seed.mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)[sel]
         model.add(obj[core], normals[sel][core].astype(np.float64) @ R.T, weight=p.model_min_views)
         model.rebuild()
         return model, origin
@@ -747,13 +751,32 @@ def make_tracker(params: TrackingParams, rho_m: float) -> MaskTracker:
     raise ValueError(f"unknown tracking backend {params.backend!r}")
 
 
+def read_seeds(store: ScanStore, seeds_group: str) -> list[dict]:
+    """The objects to track, from a seed step's group of ``store``: JSON records ``{id, start, end, best_frame,
+    stable, iou, mask}``, ``mask`` being ``[array path, index]`` of the seed mask in the store.
+
+    - ``best_frames`` (discovery): one per interaction (its attribute ``interactions``, object id = interaction
+      id); the seed mask is the candidate mask at the best frame.
+    - ``oracle_seeds`` (the ``oracle-mask`` baseline): one per handled object (its attribute ``seeds``); the
+      seed mask is the true mask in the object's clearest frame, row ``id`` of its ``mask``. Such a seed is
+      ``stable`` by construction and has no best-frame IoU (None).
+    """
+    if seeds_group == "best_frames":
+        records = store.root[seeds_group].attrs["interactions"]
+        return [{k: int(i[k]) for k in ("id", "start", "end", "best_frame")} | {"stable": bool(i["stable"]), "iou": i["iou"], "mask": ["candidates/mask", int(i["best_frame"])]} for i in records]
+    if seeds_group == ORACLE_STEP:
+        records = store.root[seeds_group].attrs["seeds"]
+        return [{k: int(i[k]) for k in ("id", "start", "end", "best_frame")} | {"stable": True, "iou": None, "mask": [f"{ORACLE_STEP}/mask", int(i["id"])]} for i in records]
+    raise ValueError(f"{seeds_group!r} is not a seed step (best_frames or {ORACLE_STEP})")
+
+
 @task(name="objects-begin", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
-def begin_objects_task(best_frames_ref: StoreRef, params: TrackingParams, fingerprint: str) -> list[dict]:
-    """Create the incomplete ``objects`` group with ``<id>/mask`` and ``<id>/poses`` for every interaction;
-    return the seeds ``{id, start, end, best_frame}`` (object id = interaction id)."""
-    store = ScanStore.open(Path(best_frames_ref.store))
+def begin_objects_task(seeds_ref: StoreRef, params: TrackingParams, fingerprint: str) -> list[dict]:
+    """Create the incomplete ``objects`` group with ``<id>/mask`` and ``<id>/poses`` for every seed of the seed
+    step ``seeds_ref`` (see :func:`read_seeds`); return the seeds."""
+    store = ScanStore.open(Path(seeds_ref.store))
     group = store.begin_step(OBJECTS_GROUP, params=params.model_dump(mode="json"), input_fingerprint=fingerprint)
-    seeds = [{k: int(i[k]) for k in ("id", "start", "end", "best_frame")} for i in store.root["best_frames"].attrs["interactions"]]
+    seeds = read_seeds(store, seeds_ref.group)
     T = store.num_frames
     for s in seeds:
         g = group.create_group(str(s["id"]))
@@ -765,7 +788,8 @@ def begin_objects_task(best_frames_ref: StoreRef, params: TrackingParams, finger
 
 @task(name="track-object", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
 def track_object_task(store_path: str, seed: dict, params: TrackingParams, rho_m: float, fingerprint: str) -> dict:
-    """Track one object; write ``objects/<id>/mask`` and ``objects/<id>/poses``; return the tracker's statistics."""
+    """Track one object (a record of :func:`read_seeds`); write ``objects/<id>/mask`` and ``objects/<id>/poses``;
+    return the tracker's statistics."""
     store = ScanStore.open(Path(store_path))
     g = store.root[OBJECTS_GROUP][str(seed["id"])]
     masks = g["mask"]
@@ -773,8 +797,10 @@ def track_object_task(store_path: str, seed: dict, params: TrackingParams, rho_m
     def write(a: int, m: np.ndarray) -> None:
         masks[a : a + len(m)] = m
 
+    array, index = seed["mask"]
+    track_seed = TrackSeed(**{k: seed[k] for k in ("id", "start", "end", "best_frame")}, mask=np.asarray(store.root[array][index], dtype=bool))
     tracker = make_tracker(params, rho_m)
-    poses = tracker.track(VideoSource(store), TrackSeed(**seed), write)
+    poses = tracker.track(VideoSource(store), track_seed, write)
     g["poses"][...] = poses
     return {"id": seed["id"], **getattr(tracker, "stats", {})}
 
@@ -793,8 +819,7 @@ def suppress_objects_task(store_path: str, seeds: list[dict], tracked: list[dict
     poses. Completes the ``objects`` group with attributes ``objects`` (records) and ``tracking`` (statistics)."""
     store = ScanStore.open(Path(store_path))
     group = store.root[OBJECTS_GROUP]
-    best = {i["id"]: i for i in store.root["best_frames"].attrs["interactions"]}
-    detections = [Detection(id=s["id"], start=s["start"], end=s["end"], stable=bool(best[s["id"]]["stable"]), best_iou=float(best[s["id"]]["iou"] if best[s["id"]]["iou"] is not None else np.nan)) for s in seeds]
+    detections = [Detection(id=s["id"], start=s["start"], end=s["end"], stable=s["stable"], best_iou=float(s["iou"] if s["iou"] is not None else np.nan)) for s in seeds]
     T = store.num_frames
     sampled = np.arange(0, T, params.nms_stride)
     masks = [np.asarray(group[str(s["id"])]["mask"].get_orthogonal_selection((sampled, slice(None), slice(None)))).reshape(len(sampled), -1) for s in seeds]

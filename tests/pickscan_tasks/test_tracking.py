@@ -147,7 +147,7 @@ def test_tracks_an_object_lifted_put_down_and_left_out_of_view():
         masks[a : a + len(m)] = m
 
     params = TrackingParams(place_window_s=1.0)
-    poses = GeometricTracker(params, rho_m=0.02).track(scene, TrackSeed(id=0, start=START, end=END, best_frame=BEST), write)
+    poses = GeometricTracker(params, rho_m=0.02).track(scene, TrackSeed(id=0, start=START, end=END, best_frame=BEST, mask=scene.frame(BEST).candidate), write)
     truth = np.stack([scene.truth(t) for t in range(T)])
     visible = truth.reshape(T, -1).sum(axis=1) >= 20
     inter = (masks & truth).reshape(T, -1).sum(axis=1)
