@@ -10,18 +10,21 @@ from pathlib import Path
 import numpy as np
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
+from prefect.task_runners import ThreadPoolTaskRunner
 
 from flows.ingest import ingest_flow
-from flows.process_scan import STAGES, _Steps, process_scan
+from flows.process_scan import STAGES, _Steps, downstream_steps, process_scan, scene_steps, write_timings
 from pickscan_tasks.config import PickScanConfig, dump_config
 from pickscan_tasks.metrics import mesh_accuracy
 from pickscan_tasks.evaluation import OBJECT_COLUMNS, RESULT_COLUMNS, ChamferFn, mean_row, score_run_task
 from pickscan_tasks.oracle import STEP as ORACLE_STEP
 from pickscan_tasks.oracle import oracle_seeds_task
 from pickscan_tasks.results_tables import results_markdown, write_csv
+from storage.capture import default_workers
 from storage.errors import ScanInputError
 from storage.ground_truth import GroundTruth
 from storage.mesh_io import TexturedMesh
+from storage.store import ScanStore
 
 #: ``ours``: the method with its configuration; ``oracle-mask``: true masks in each handled object's clearest
 #: frame instead of discovery (SAM*'s analogue); ``gt-arm``: ours with the ground-truth arm masks.
@@ -73,24 +76,30 @@ def method_config(method: str, scan_dir: Path, config: PickScanConfig) -> PickSc
     return config
 
 
-def run_oracle_mask(scan_dir: Path, run_dir: Path, config: PickScanConfig) -> None:
-    """The ``oracle-mask`` run: ingest, then the true seeds (store group ``oracle_seeds``) instead of discovery.
+@flow(name="oracle-mask", flow_run_name="oracle-mask {scan_dir}", task_runner=ThreadPoolTaskRunner(max_workers=default_workers()))
+def run_oracle_mask(scan_dir: Path, run_dir: Path, config: PickScanConfig, until: str = STAGES[-1]) -> None:
+    """The ``oracle-mask`` run: ``process_scan`` with the true seeds (store group ``oracle_seeds``: each handled
+    object's true mask in its clearest frame) in place of discovery's interactions and best frames.
 
-    The seeds are what tracking (issue 5) starts from in place of discovery's best-frame masks; that step and
-    reconstruction (issue 6) are to be called here, on ``seeds``, once they are merged. Until then the run
-    has no objects and its mask and chamfer figures are "–".
+    The steps before (camera, static phase, initial cloud, poses, moving distance, arm, candidates) and after
+    (tracking with duplicate suppression, reconstruction) are ``process_scan``'s own, with the same cache and
+    the same outputs in ``run_dir`` (``scan.zarr``, ``params.yaml``, ``timings.json``, ``objects.json``,
+    ``objects/<id>/``), but no ``discovery.json``: nothing is discovered. With ``until="discovery"`` the run
+    stops after the seeds.
     """
+    run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     dump_config(config, run_dir / "params.yaml")
     started = time.perf_counter()
     inp = ingest_flow(Path(scan_dir) / "scan.r3d", run_dir / "scan.zarr", config.ingest, overwrite=True)
     step = _Steps(inp.store)
-    step.timings["ingest"] = {"seconds": round(time.perf_counter() - started, 3)}
+    step.timings["ingest"] = {"seconds": round(time.perf_counter() - started, 3), "frames": ScanStore.open(Path(inp.store), mode="r").num_frames}
     gt_path = Path(scan_dir) / "gt.zarr"
     truth = GroundTruth.open(gt_path)
-    step(oracle_seeds_task, ORACLE_STEP, (inp,), str(gt_path), truth.interactions.tolist())
-    step.timings["total"] = {"seconds": round(time.perf_counter() - started, 3), "frames": truth.num_frames}
-    (run_dir / "timings.json").write_text(json.dumps(step.timings, indent=2) + "\n")
+    _, candidates = scene_steps(step, inp, config)
+    seeds = step(oracle_seeds_task, ORACLE_STEP, (inp,), str(gt_path), truth.interactions.tolist())
+    downstream_steps(step, seeds, candidates, run_dir, config, until)
+    write_timings(step, run_dir, started)
 
 
 def _plain(row: dict) -> dict:
@@ -131,7 +140,7 @@ def evaluate(dataset: Path, out: Path, methods: tuple[str, ...] = METHODS, confi
             cfg = method_config(method, scan_dir, config)
             started = time.perf_counter()
             if method == "oracle-mask":
-                run_oracle_mask(scan_dir, run_dir, cfg)
+                run_oracle_mask(scan_dir, run_dir, cfg, until)
             else:
                 process_scan(scan_dir / "scan.r3d", run_dir, cfg, until)
             wall_s = time.perf_counter() - started

@@ -50,14 +50,16 @@ class _Steps:
         self._record(group, started, state.is_completed() and state.name == "Cached")
         return ref
 
-    def objects(self, best_frames: StoreRef, params, rho_m: float) -> StoreRef:
-        """The tracking step, fanned out: the ``objects`` group is begun, every object is tracked by its own
-        (mapped, parallel) task, then duplicates are suppressed and the group completed."""
-        fingerprint = step_fingerprint(OBJECTS_GROUP, best_frames.fingerprint, params, rho_m)
+    def objects(self, seeds_ref: StoreRef, candidates: StoreRef, params, rho_m: float) -> StoreRef:
+        """The tracking step, fanned out: the ``objects`` group is begun with one object per seed of the seed
+        step ``seeds_ref`` (discovery's ``best_frames`` or the oracle's ``oracle_seeds``), every object is tracked
+        by its own (mapped, parallel) task through the video of the steps up to ``candidates`` (poses, moving
+        distance, arm and candidate masks), then duplicates are suppressed and the group completed."""
+        fingerprint = step_fingerprint(OBJECTS_GROUP, seeds_ref.fingerprint, candidates.fingerprint, params, rho_m)
         current = ScanStore.open(Path(self.store), mode="r").step_is_complete(OBJECTS_GROUP, fingerprint)
         started = time.perf_counter()
         fresh = {"refresh_cache": not current}
-        seeds = begin_objects_task.with_options(**fresh)(best_frames, params, fingerprint=fingerprint)
+        seeds = begin_objects_task.with_options(**fresh)(seeds_ref, params, fingerprint=fingerprint)
         futures = track_object_task.with_options(**fresh).map(unmapped(self.store), seeds, unmapped(params), unmapped(rho_m), fingerprint=unmapped(fingerprint))
         tracked = [f.result() for f in futures]
         state = suppress_objects_task.with_options(**fresh)(self.store, seeds, tracked, params, fingerprint=fingerprint, return_state=True)
@@ -84,6 +86,50 @@ def _input_ref(scan: Path, store_path: Path, config: PickScanConfig) -> StoreRef
         shutil.copytree(scan, store_path)
     store = ScanStore.open(store_path)
     return StoreRef(store=str(store_path), group=INPUT_GROUP, fingerprint=store.input.attrs["input_fingerprint"])
+
+
+def scene_steps(step: _Steps, inp: StoreRef, c: PickScanConfig) -> tuple[StoreRef, StoreRef]:
+    """Steps 1–7 on the ingested capture ``inp``: camera, static phase, initial cloud, refined poses, moving
+    distance, arm and candidates, all that discovery's seeds and tracking read. Returns the ``static`` and
+    ``candidates`` references (the last depends on all the others)."""
+    # Odometry's parameters concern only captures without poses; elsewhere they must not invalidate the cache.
+    has_poses = bool(ScanStore.open(Path(inp.store), mode="r").input.attrs.get("has_poses"))
+    camera = step(camera_task, "camera", (inp,), None if has_poses else c.odometry)
+    static = step(static_end_task, "static", (camera,), c.static, c.initial_cloud, c.moving)
+    cloud = step(initial_cloud_task, "initial_cloud", (static, camera), c.initial_cloud, c.static.guard_s)
+    poses = step(refine_poses_task, "poses", (cloud, camera), c.poses, c.moving.depth_trunc_m)
+    moving = step(moving_task, "moving", (poses, cloud), c.moving)
+    arm = step(arm_task, "arm", (moving, static), c.arm, c.moving.rho_m, c.moving.depth_trunc_m)
+    candidates = step(candidates_task, "candidates", (arm, moving), c.candidates, c.moving)
+    return static, candidates
+
+
+def downstream_steps(step: _Steps, seeds_ref: StoreRef, candidates: StoreRef, run_dir: Path, c: PickScanConfig, until: str, runner: str = "threads", dask_address: str | None = None) -> list[dict] | None:
+    """The stages after the seeds, up to ``until``: tracking from the seed step ``seeds_ref`` (writes
+    ``run_dir/objects.json``), then reconstruction (``run_dir/objects/<id>/``), both timed into ``step.timings``.
+
+    Returns:
+        The records of ``objects.json``; None when ``until`` stops before tracking.
+    """
+    if STAGES.index(until) < STAGES.index("tracking"):
+        return None
+    step.objects(seeds_ref, candidates, c.tracking, c.moving.rho_m)
+    store_path = Path(step.store)
+    objects = list(ScanStore.open(store_path, mode="r").root[OBJECTS_GROUP].attrs["objects"])
+    (run_dir / "objects.json").write_text(json.dumps({"objects": objects}, indent=2) + "\n")
+    if until == "reconstruction":
+        started = time.perf_counter()
+        reconstruct_objects(store_path, run_dir, None, c.reconstruction, runner, dask_address)
+        store = ScanStore.open(store_path, mode="r")
+        recomputed = store.root["reconstruction"].attrs["recomputed"]
+        step.timings["reconstruction"] = {"seconds": round(time.perf_counter() - started, 3), "cached": not recomputed, "frames": store.num_frames}
+    return objects
+
+
+def write_timings(step: _Steps, run_dir: Path, started: float) -> None:
+    """``run_dir/timings.json``: the steps' timings and the run's total since ``started`` (``time.perf_counter``)."""
+    step.timings["total"] = {"seconds": round(time.perf_counter() - started, 3), "frames": ScanStore.open(Path(step.store), mode="r").num_frames}
+    (run_dir / "timings.json").write_text(json.dumps(step.timings, indent=2) + "\n")
 
 
 @flow(name="process-scan", flow_run_name="process {scan}", task_runner=ThreadPoolTaskRunner(max_workers=default_workers()))
@@ -114,19 +160,9 @@ def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanCon
     step = _Steps(inp.store)
     step.timings["ingest"] = {"seconds": round(time.perf_counter() - started, 3), "frames": ScanStore.open(store_path, mode="r").num_frames}
     c = config
-    # Odometry's parameters concern only captures without poses; elsewhere they must not invalidate the cache.
-    has_poses = bool(ScanStore.open(store_path, mode="r").input.attrs.get("has_poses"))
-    camera = step(camera_task, "camera", (inp,), None if has_poses else c.odometry)
-    static = step(static_end_task, "static", (camera,), c.static, c.initial_cloud, c.moving)
-    cloud = step(initial_cloud_task, "initial_cloud", (static, camera), c.initial_cloud, c.static.guard_s)
-    poses = step(refine_poses_task, "poses", (cloud, camera), c.poses, c.moving.depth_trunc_m)
-    moving = step(moving_task, "moving", (poses, cloud), c.moving)
-    arm = step(arm_task, "arm", (moving, static), c.arm, c.moving.rho_m, c.moving.depth_trunc_m)
-    candidates = step(candidates_task, "candidates", (arm, moving), c.candidates, c.moving)
+    static, candidates = scene_steps(step, inp, c)
     interactions = step(interactions_task, "interactions", (candidates, static), c.interactions, c.candidates.max_fingertip_distance_m)
     best_frames = step(best_frames_task, "best_frames", (interactions, candidates), c.best_frame)
-    if STAGES.index(until) >= STAGES.index("tracking"):
-        step.objects(best_frames, c.tracking, c.moving.rho_m)
 
     store = ScanStore.open(store_path, mode="r")
     discovery = {
@@ -139,16 +175,10 @@ def process_scan(scan: Path, run_dir: Path, config: PickScanConfig = PickScanCon
     }
     (run_dir / "discovery.json").write_text(json.dumps(discovery, indent=2) + "\n")
     result = dict(discovery)
-    if OBJECTS_GROUP in step.timings:
-        result["objects"] = list(store.root[OBJECTS_GROUP].attrs["objects"])
-        (run_dir / "objects.json").write_text(json.dumps({"objects": result["objects"]}, indent=2) + "\n")
-    if until == "reconstruction":
-        started_reconstruction = time.perf_counter()
-        reconstruct_objects(store_path, run_dir, None, c.reconstruction, runner, dask_address)
-        recomputed = ScanStore.open(store_path, mode="r").root["reconstruction"].attrs["recomputed"]
-        step.timings["reconstruction"] = {"seconds": round(time.perf_counter() - started_reconstruction, 3), "cached": not recomputed, "frames": store.num_frames}
-    step.timings["total"] = {"seconds": round(time.perf_counter() - started, 3), "frames": store.num_frames}
-    (run_dir / "timings.json").write_text(json.dumps(step.timings, indent=2) + "\n")
+    objects = downstream_steps(step, best_frames, candidates, run_dir, c, until, runner, dask_address)
+    if objects is not None:
+        result["objects"] = objects
+    write_timings(step, run_dir, started)
     key = re.sub(r"[^a-z0-9-]+", "-", f"discovery-{Path(scan).stem}".lower()).strip("-")
     create_table_artifact(
         key=key,
