@@ -84,6 +84,24 @@ def test_object_model_keeps_voxels_seen_often_enough():
     assert np.allclose(model.normals[np.argmin(model.points[:, 0])], [0, 0, 1])
 
 
+def test_seeds_of_discovery_and_of_the_oracle_point_at_their_masks():
+    from types import SimpleNamespace
+
+    import zarr
+
+    from pickscan_tasks.tracking import read_seeds
+
+    root = zarr.open_group(zarr.storage.MemoryStore(), mode="w")
+    root.create_group("best_frames").attrs["interactions"] = [{"id": 3, "start": 10, "end": 40, "best_frame": 22, "stable": False, "iou": 0.5}]
+    root.create_group("oracle_seeds").attrs["seeds"] = [{"id": 0, "object": 7, "name": "mug", "interaction_ids": [0, 2], "start": 5, "end": 9, "best_frame": 6, "visible_px": 80}]
+    store = SimpleNamespace(root=root)
+    # discovery: the candidate mask at the best frame; the oracle: its own row of oracle_seeds/mask
+    assert read_seeds(store, "best_frames") == [{"id": 3, "start": 10, "end": 40, "best_frame": 22, "stable": False, "iou": 0.5, "mask": ["candidates/mask", 22]}]
+    assert read_seeds(store, "oracle_seeds") == [{"id": 0, "start": 5, "end": 9, "best_frame": 6, "stable": True, "iou": None, "mask": ["oracle_seeds/mask", 0]}]
+    with pytest.raises(ValueError, match="'candidates' is not a seed step"):
+        read_seeds(store, "candidates")
+
+
 def test_responsible_interaction_is_the_first_not_yet_ended():
     members = [{"id": 4, "start": 10, "end": 20}, {"id": 7, "start": 50, "end": 60}]
     assert _responsible(members, np.array([0, 20, 21, 60, 99])).tolist() == [0, 0, 1, 1, 1]
