@@ -16,8 +16,10 @@ import zarr
 from flows.benchmark import benchmark_plan, generate_scan, parse_plan
 from flows.evaluate import evaluate, method_config
 from pickscan_tasks.config import PickScanConfig
+from pickscan_tasks.tracking import camera_points
 from storage.errors import ScanInputError
 from storage.ground_truth import GroundTruth
+from storage.store import ScanStore
 from tests.flows.test_cli import run_cli
 
 
@@ -48,6 +50,12 @@ def best_interval_matching(found: list[tuple[int, int]], truth: list[tuple[int, 
     return best
 
 
+#: The matching threshold of these evaluations. On tiny both methods' tracks miss the object at rest before its
+#: handling (their mean mask IoU is 0.2-0.3), so the default 0.5 would match nothing and leave chamfer untested.
+MIN_MASK_IOU = 0.1
+EVAL_SETTINGS = ("--set", f"evaluation.min_mask_iou={MIN_MASK_IOU}")
+
+
 @pytest.fixture(scope="module")
 def evaluated(prefect_server, tiny_scan, tmp_path_factory):
     dataset = tmp_path_factory.mktemp("dataset")
@@ -55,9 +63,27 @@ def evaluated(prefect_server, tiny_scan, tmp_path_factory):
     (dataset / "not-a-scan").mkdir()  # ignored: no scan.r3d and gt.zarr
     results = tmp_path_factory.mktemp("results")
     # gt-arm differs from ours only by its configuration (test_gt_arm_runs_with_the_true_arm); left out for time
-    done = run_cli("eval", dataset, "--out", results, "--methods", "ours,oracle-mask")
+    done = run_cli("eval", dataset, "--out", results, "--methods", "ours,oracle-mask", *EVAL_SETTINGS)
     assert done.returncode == 0, done.stderr
     return dataset, results, GroundTruth.open(tiny_scan.out / "gt.zarr")
+
+
+def recomputed_mask_ious(run: Path, truth: GroundTruth) -> tuple[list[dict], np.ndarray]:
+    """The run's detections (non-suppressed objects) and their mean mask IoU (D,K) against the true handled
+    objects over the frames where either mask is non-empty, recomputed from whole-capture arrays."""
+    objects = [o for o in json.loads((run / "objects.json").read_text())["objects"] if not o["suppressed"]]
+    store = zarr.open_group(str(run / "scan.zarr"), mode="r")
+    handled = sorted({int(k) for k, _, _ in truth.interactions})
+    ious = np.zeros((len(objects), len(handled)))
+    for i, o in enumerate(objects):
+        mine = np.asarray(store["objects"][str(o["id"])]["mask"][...])
+        for j, k in enumerate(handled):
+            theirs = np.asarray(truth.instance[...]) == k + 1
+            either = (mine | theirs).reshape(len(mine), -1).any(axis=1)
+            inter = (mine & theirs).reshape(len(mine), -1).sum(axis=1)[either]
+            union = (mine | theirs).reshape(len(mine), -1).sum(axis=1)[either]
+            ious[i, j] = float(np.mean(inter / union)) if either.any() else 0.0
+    return objects, ious
 
 
 def test_eval_tables_agree_with_a_recomputation(evaluated):
@@ -65,44 +91,38 @@ def test_eval_tables_agree_with_a_recomputation(evaluated):
     rows = {(r["scene"], r["method"]): r for r in read_csv(results / "results.csv")}
     assert list(rows) == [("tiny", "ours"), ("tiny", "oracle-mask"), ("mean", "ours"), ("mean", "oracle-mask")]
     spans = [(int(a), int(b)) for _, a, b in truth.interactions]
-    for method in ("ours",):
+    per_object = {r["method"]: r for r in read_csv(results / "per_object.csv")}
+    assert [(r["method"], r["name"]) for r in read_csv(results / "per_object.csv")] == [(m, truth.object_names[int(truth.interactions[0][0])]) for m in ("ours", "oracle-mask")]
+    for method in ("ours", "oracle-mask"):
         run = results / "runs" / "tiny" / method
         row = rows[("tiny", method)]
+        # detections are the tracked objects that survived duplicate suppression, matched on mask IoU
+        objects, ious = recomputed_mask_ious(run, truth)
+        assert ious.shape[1] == 1  # one handled object, so the best object is the one-to-one assignment
+        matched = [max((ious[i, 0] for i in range(len(objects))), default=0.0)]
+        matched = [v if v >= MIN_MASK_IOU else 0.0 for v in matched]
+        tp = sum(v > 0 for v in matched)
+        assert number(row["mask_iou"]) == pytest.approx(np.mean(matched), abs=1e-4) == pytest.approx(number(per_object[method]["mask_iou"]), abs=1e-4)
+        assert (row["chamfer_cm"] == "") == (tp == 0) and row["chamfer_cm"] == per_object[method]["chamfer_cm"]  # matched objects only
+        timings = json.loads((run / "timings.json").read_text())
+        assert number(row["runtime_s"]) == pytest.approx(sum(t.get("compute_s") or 0 for k, t in timings.items() if k not in ("ingest", "total")), abs=1e-3)
+        mean = rows[("mean", method)]
+        assert all(mean[c] == row[c] for c in ("precision", "recall", "false_positives", "interaction_tiou", "mask_iou", "chamfer_cm"))  # one scan
+        if method == "oracle-mask":
+            assert row["level"] == "oracle" and row["precision"] == row["false_positives"] == row["interaction_tiou"] == ""
+            continue
         found = [(i["start"], i["end"]) for i in json.loads((run / "discovery.json").read_text())["interactions"]]
         per_truth = best_interval_matching(found, spans, 0.5)
         assert number(row["interaction_tiou"]) == pytest.approx(np.mean(per_truth), abs=1e-5)
-        # detections are the tracked objects that survived duplicate suppression, matched on mask IoU
         assert row["level"] == "objects"
-        objects = [o for o in json.loads((run / "objects.json").read_text())["objects"] if not o["suppressed"]]
-        store = zarr.open_group(str(run / "scan.zarr"), mode="r")
-        handled = sorted({int(k) for k, _, _ in truth.interactions})
-        ious = np.zeros((len(objects), len(handled)))
-        for i, o in enumerate(objects):
-            mine = np.asarray(store["objects"][str(o["id"])]["mask"][...])
-            for j, k in enumerate(handled):
-                theirs = np.asarray(truth.instance[...]) == k + 1
-                either = (mine | theirs).reshape(len(mine), -1).any(axis=1)
-                inter = (mine & theirs).reshape(len(mine), -1).sum(axis=1)[either]
-                union = (mine | theirs).reshape(len(mine), -1).sum(axis=1)[either]
-                ious[i, j] = float(np.mean(inter / union)) if either.any() else 0.0
-        assert len(handled) == 1  # so the best object is the one-to-one assignment
-        matched = [max((ious[i, 0] for i in range(len(objects))), default=0.0)]
-        matched = [v if v >= 0.5 else 0.0 for v in matched]
-        tp = sum(v > 0 for v in matched)
         assert (int(row["detections"]), int(row["true_positives"]), int(row["false_positives"])) == (len(objects), tp, len(objects) - tp)
-        assert number(row["recall"]) == pytest.approx(tp / len(handled))
+        assert number(row["recall"]) == pytest.approx(tp / len(ious.T))
         assert number(row["precision"]) == pytest.approx(tp / len(objects)) if objects else row["precision"] == ""
-        assert number(row["mask_iou"]) == pytest.approx(np.mean(matched), abs=1e-4)
-        timings = json.loads((run / "timings.json").read_text())
-        assert number(row["runtime_s"]) == pytest.approx(sum(t.get("compute_s") or 0 for k, t in timings.items() if k not in ("ingest", "total")), abs=1e-3)
-        assert (row["chamfer_cm"] == "") == (tp == 0)  # chamfer over matched objects only
-        mean = rows[("mean", method)]
-        assert all(mean[c] == row[c] for c in ("precision", "recall", "false_positives", "interaction_tiou", "mask_iou"))  # one scan
     assert yaml_arm_backend(results / "runs" / "tiny" / "ours") == "appearance"
+    # the oracle's track starts from the true mask: on tiny it is matched and reconstructed (mask IoU 0.29 and
+    # chamfer 1.88 cm measured, against ours' 0.23 and 1.97 cm)
     oracle = rows[("tiny", "oracle-mask")]
-    assert oracle["level"] == "oracle" and oracle["precision"] == oracle["false_positives"] == oracle["interaction_tiou"] == ""
-    per_object = read_csv(results / "per_object.csv")
-    assert [(r["method"], r["name"]) for r in per_object] == [(m, truth.object_names[int(truth.interactions[0][0])]) for m in ("ours", "oracle-mask")]
+    assert number(oracle["mask_iou"]) >= MIN_MASK_IOU and 0 < number(oracle["chamfer_cm"]) < 5
 
 
 def yaml_arm_backend(run: Path) -> str:
@@ -124,6 +144,27 @@ def test_oracle_seed_is_the_true_mask_in_the_clearest_frame(evaluated):
     np.testing.assert_array_equal(group["mask"][0], masks[expected - contact])
 
 
+def test_oracle_tracks_its_seeds_on_the_pipelines_own_poses(evaluated):
+    _, results, _ = evaluated
+    runs = results / "runs" / "tiny"
+    oracle = ScanStore.open(runs / "oracle-mask" / "scan.zarr", mode="r")
+    ours = zarr.open_group(str(runs / "ours" / "scan.zarr"), mode="r")
+    cameras = np.asarray(oracle.root["poses"]["refined"][...])
+    np.testing.assert_allclose(cameras, ours["poses"]["refined"][...], atol=1e-9)  # the same steps computed them
+    assert "interactions" not in oracle.root and "best_frames" not in oracle.root and not (runs / "oracle-mask" / "discovery.json").exists()
+    seeds = oracle.root["oracle_seeds"].attrs["seeds"]
+    objects = json.loads((runs / "oracle-mask" / "objects.json").read_text())["objects"]
+    assert [(o["id"], o["start"], o["end"], o["best_frame"], o["suppressed"]) for o in objects] == [(s["id"], s["start"], s["end"], s["best_frame"], False) for s in seeds]
+    for o in objects:
+        assert (runs / "oracle-mask" / "objects" / str(o["id"]) / "mesh.ply").is_file()
+        # the object frame's origin is the world centroid of the *true* seed mask's points in the clearest frame
+        b = o["best_frame"]
+        points = camera_points(np.asarray(oracle.input["depth"][b]), oracle.K)
+        under = np.asarray(oracle.root["oracle_seeds"]["mask"][o["id"]]) & np.isfinite(points[..., 2])
+        centroid = (points[under].astype(np.float64) @ cameras[b][:3, :3].T + cameras[b][:3, 3]).mean(axis=0)
+        np.testing.assert_allclose(oracle.root["objects"][str(o["id"])]["poses"][b][:3, 3], centroid, atol=1e-6)
+
+
 def test_results_markdown_and_artifacts(evaluated, prefect_server):
     _, results, _ = evaluated
     md = (results / "results.md").read_text()
@@ -141,13 +182,15 @@ def test_results_markdown_and_artifacts(evaluated, prefect_server):
 def test_second_eval_reuses_the_runs(evaluated):
     dataset, results, _ = evaluated
     before = {(r["scene"], r["method"]): r for r in read_csv(results / "results.csv")}
-    done = run_cli("eval", dataset, "--out", results, "--methods", "ours")
+    done = run_cli("eval", dataset, "--out", results, "--methods", "ours,oracle-mask", *EVAL_SETTINGS)
     assert done.returncode == 0, done.stderr
-    timings = json.loads((results / "runs" / "tiny" / "ours" / "timings.json").read_text())
-    assert all(t["cached"] for k, t in timings.items() if k not in ("ingest", "total"))
+    for method in ("ours", "oracle-mask"):
+        timings = json.loads((results / "runs" / "tiny" / method / "timings.json").read_text())
+        assert all(t["cached"] for k, t in timings.items() if k not in ("ingest", "total")), method
     after = {(r["scene"], r["method"]): r for r in read_csv(results / "results.csv")}
-    assert list(after) == [("tiny", "ours"), ("mean", "ours")]
-    assert {k: v for k, v in after[("tiny", "ours")].items() if k != "wall_s"} == {k: v for k, v in before[("tiny", "ours")].items() if k != "wall_s"}
+    assert list(after) == list(before)
+    for key in (("tiny", "ours"), ("tiny", "oracle-mask")):
+        assert {k: v for k, v in after[key].items() if k != "wall_s"} == {k: v for k, v in before[key].items() if k != "wall_s"}
 
 
 def test_gt_arm_runs_with_the_true_arm(tmp_path):
