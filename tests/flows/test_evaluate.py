@@ -231,8 +231,11 @@ def test_benchmark_plan():
 
 def test_small_benchmark_generates_then_reuses(prefect_server, tmp_path):
     out = tmp_path / "bench"
-    done = run_cli("benchmark", "--out", out, "--presets", "tiny", "--seeds", "3", "--frames", "40", "--methods", "oracle-mask")
+    # the oracle up to its seeds: the cheapest run there is (the plumbing of the benchmark is under test)
+    done = run_cli("benchmark", "--out", out, "--presets", "tiny", "--seeds", "3", "--frames", "40", "--methods", "oracle-mask", "--until", "discovery")
     assert done.returncode == 0, done.stderr
+    assert "oracle_seeds" in json.loads((out / "results" / "runs" / "tiny-s3" / "oracle-mask" / "timings.json").read_text())
+    assert not (out / "results" / "runs" / "tiny-s3" / "oracle-mask" / "objects.json").exists()
     scan = out / "scans" / "tiny-s3"
     assert GroundTruth.open(scan / "gt.zarr").num_frames == 40 and json.loads((scan / "benchmark.json").read_text()) == {"preset": "tiny", "seed": 3, "frames": 40}
     rows = read_csv(out / "results" / "results.csv")
