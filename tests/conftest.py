@@ -30,7 +30,8 @@ def prefect_server():
     from prefect.settings import PREFECT_API_URL
     from prefect.testing.utilities import prefect_test_harness
 
-    with prefect_test_harness(server_startup_timeout=60):
+    # generous: on a loaded 2-core machine the server has been seen to need more than 60 s to start
+    with prefect_test_harness(server_startup_timeout=180):
         url = PREFECT_API_URL.value()
         os.environ["PREFECT_API_URL"] = url
         try:
