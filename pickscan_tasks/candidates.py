@@ -35,7 +35,7 @@ from pickscan_tasks.config import CandidateParams, MovingParams
 from pickscan_tasks.initial_cloud import world_points
 from pickscan_tasks.progress import frame_progress
 
-__all__ = ["BlobChoice", "Candidate", "candidate_mask", "candidates_task", "choose_blob", "fingertip_mask", "fingertip_static_distance", "split_blobs"]
+__all__ = ["BlobChoice", "Candidate", "candidate_mask", "candidates_task", "choose_blob", "fingertip_mask", "fingertip_static_distance", "on_plane", "split_blobs"]
 
 #: Tolerance on the band's row cutoff, so that ``0.1 * 30 = 3.0000000000000004`` does not add a row and
 #: ``2.9999999999999996`` does not lose one.
@@ -255,15 +255,25 @@ class Candidate(NamedTuple):
     d_object: float
 
 
-def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, params: CandidateParams) -> Candidate:
-    """The candidate object mask of one frame: moving minus the (dilated) arm and depth edges, the blob nearest
-    the fingertips.
+def on_plane(points: np.ndarray, plane: np.ndarray, tolerance: float) -> np.ndarray:
+    """(h,w) bool: pixels whose point (h,w,3, NaN without depth) lies within ``tolerance`` metres of the plane
+    ``(a, b, c, d)`` (unit normal; ``a*x + b*y + c*z + d = 0``)."""
+    a, b, c, d = (float(v) for v in plane)
+    with np.errstate(invalid="ignore"):
+        return np.abs(points[..., 0] * a + points[..., 1] * b + points[..., 2] * c + d) < tolerance
+
+
+def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, params: CandidateParams, table_plane: np.ndarray | None = None) -> Candidate:
+    """The candidate object mask of one frame: moving minus the (dilated) arm, the table and depth edges, the
+    blob nearest the fingertips.
 
     Args:
         moving: (h, w) bool moving mask; pixels without depth are expected to be False already.
         arm: (h, w) bool arm mask.
         points: (h, w, 3) float world points in metres, NaN where there is no depth.
-        params: blob area (fraction of h*w), connectivity, fingertip band, arm dilation (pixels, square kernel).
+        params: blob area (fraction of h*w), connectivity, fingertip band, arm dilation (pixels, square kernel),
+            table tolerance.
+        table_plane: (4,) the table's plane (:func:`pickscan_tasks.initial_cloud.dominant_plane`); None: no table.
 
     Returns:
         The :class:`Candidate`.
@@ -278,8 +288,11 @@ def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, para
     if r > 0 and arm.any():
         kernel = np.ones((2 * r + 1, 2 * r + 1), dtype=np.uint8)
         removed = cv2.dilate(arm.view(np.uint8), kernel).view(bool)
+    free = moving & ~removed
+    if table_plane is not None and params.table_plane_m > 0:
+        free &= ~on_plane(points, table_plane, params.table_plane_m)
     edges = depth_edges(points, params.depth_edge_m)
-    objects = moving & ~removed & ~edges
+    objects = free & ~edges
     min_area = int(round(params.min_blob_fraction * h * w))
     labels, count = split_blobs(objects, min_area, params.connectivity)
     choice = choose_blob(labels, count, points, fingertip_mask(arm, params.fingertip_band), params.max_fingertip_distance_m)
@@ -289,7 +302,7 @@ def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, para
         # (paper-1 s0: 0.3 m for a second mid-interaction, which closed it).
         return Candidate(np.zeros((h, w), dtype=bool), float("nan") if np.isnan(choice.distance) else float("inf"))
     blob = labels == choice.label
-    return Candidate(blob | edge_neighbours(blob, moving & ~removed & edges, points, params.depth_edge_m), choice.distance)
+    return Candidate(blob | edge_neighbours(blob, free & edges, points, params.depth_edge_m), choice.distance)
 
 
 def edge_neighbours(blob: np.ndarray, allowed: np.ndarray, points: np.ndarray, max_gap: float) -> np.ndarray:
@@ -341,6 +354,8 @@ def candidates_task(arm_ref: StoreRef, moving_ref: StoreRef, params: CandidatePa
         d_object = np.full(T, np.nan)
         poses = np.asarray(store.root["poses"]["refined"][...])
         depth, distance, arm = store.input["depth"], store.root["moving"]["distance"], store.root["arm"]["mask"]
+        plane = store.root["initial_cloud"].attrs.get("table_plane")
+        table = None if plane is None else np.asarray(plane)
         with frame_progress("candidates", T) as advance:
 
             def work(a: int, b: int) -> None:
@@ -352,7 +367,7 @@ def candidates_task(arm_ref: StoreRef, moving_ref: StoreRef, params: CandidatePa
                     points = world_points(depth_chunk[i], store.K, poses[a + i], moving.depth_trunc_m)
                     with np.errstate(invalid="ignore"):
                         is_moving = dist_chunk[i] >= moving.rho_m
-                    out[i], d_object[a + i] = candidate_mask(is_moving, arm_chunk[i], points, params)
+                    out[i], d_object[a + i] = candidate_mask(is_moving, arm_chunk[i], points, params, table)
                     d_static[a + i] = fingertip_static_distance(dist_chunk[i], fingertip_mask(arm_chunk[i], params.fingertip_band))
                 masks[a:b] = out
                 advance(b - a)

@@ -230,6 +230,11 @@ class CandidateParams(Section):
     """The chosen blob's median distance to the fingertips must be at most this; otherwise the frame has no
     candidate (the d_object signal still records the nearest blob's distance)."""
 
+    table_plane_m: float = Field(0.01, ge=0)
+    """Pixels within this distance of the initial cloud's dominant plane (the table) are never candidates:
+    parts of the table the static phase did not see count as moving, and beside the hand such a patch won
+    the blob choice (clutter s0: the best frame of the mug was the table). 0 keeps them."""
+
     depth_edge_m: float = Field(0.03, gt=0)
     """Neighbouring pixels whose 3D points are farther apart than this are not connected: a held object and the
     wall behind it are one region in the image but not in space (and flying pixels at edges are dropped)."""

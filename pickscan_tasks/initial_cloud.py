@@ -17,7 +17,7 @@ import torch
 from prefect import task
 from scipy.spatial import cKDTree
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, FramesInOrder, StoreRef, camera_poses, writing_step
+from pickscan_tasks.common import CAMERA_GROUP, STEP_CACHE_POLICY, FramesInOrder, StoreRef, camera_poses, writing_step
 from pickscan_tasks.config import InitialCloudParams
 from storage.capture import default_workers
 from storage.errors import ScanInputError
@@ -177,6 +177,53 @@ class DistanceGrid:
         return out.reshape(shape).numpy()
 
 
+#: World up of the camera poses (gravity-aligned worlds are y up, like ARKit's).
+WORLD_UP = np.array([0.0, 1.0, 0.0])
+
+
+def dominant_plane(points: np.ndarray, tolerance: float, up: np.ndarray = WORLD_UP, max_tilt_deg: float = 10.0) -> np.ndarray | None:
+    """The horizontal plane holding the most points (in a tabletop scan, the table top).
+
+    The most populated height (a histogram of the points' heights along ``up``, bins of ``tolerance``, each
+    bin counted with its two neighbours) gives a first plane; a least-squares plane through the points within
+    twice ``tolerance`` of it, then through those within ``tolerance`` of that one, allows for a table a
+    little off level. Walls cannot win, however many points they hold (clutter s0: a wall held more of the
+    cloud than the table, and a RANSAC over all planes took it).
+
+    Args:
+        points: (N,3) world metres.
+        tolerance: metres; about the cloud's voxel.
+        up: (3,) unit vector, the world's up.
+        max_tilt_deg: a fitted plane tilted more than this is not trusted; the level plane at the peak height
+            is returned instead.
+
+    Returns:
+        (4,) float64 ``(a, b, c, d)`` with unit normal ``(a, b, c)`` pointing up: point p is on the plane when
+        ``a*x + b*y + c*z + d = 0``; None with fewer than 3 points.
+    """
+    points = np.asarray(points, np.float64)
+    up = np.asarray(up, np.float64)
+    if len(points) < 3:
+        return None
+    height = points @ up
+    lo = float(height.min())
+    counts = np.bincount(((height - lo) / tolerance).astype(np.int64))
+    smoothed = np.convolve(counts, np.ones(3), mode="same")
+    peak = lo + (int(np.argmax(smoothed)) + 0.5) * tolerance
+    plane = np.append(up, -peak)
+    for band in (2 * tolerance, tolerance):
+        inliers = points[np.abs(points @ plane[:3] + plane[3]) < band]
+        if len(inliers) < 3:
+            break
+        centre = inliers.mean(axis=0)
+        normal = np.linalg.svd(inliers - centre, full_matrices=False)[2][-1]  # smallest singular vector
+        normal = normal if normal @ up >= 0 else -normal
+        if normal @ up < np.cos(np.radians(max_tilt_deg)):
+            break
+        plane = np.append(normal, -float(normal @ centre))
+    return plane
+
+
 def fuse_static_cloud(read_depth, poses: np.ndarray, K: np.ndarray, stop: int, fps: float, params: InitialCloudParams, confidence=None) -> np.ndarray:
     """Fuse frames [0, stop) at the configured rate into the initial cloud, (N,3) float32 world points.
 
@@ -201,7 +248,9 @@ def load_grid(store: ScanStore) -> DistanceGrid:
 
 @task(name="initial-cloud", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
 def initial_cloud_task(static: StoreRef, camera: StoreRef, params: InitialCloudParams, guard_s: float, fingerprint: str) -> StoreRef:
-    """Fuse the static phase (with the ``camera`` step's poses) into ``initial_cloud/points`` and save its distance grid ``initial_cloud/grid``."""
+    """Fuse the static phase (with the ``camera`` step's poses) into ``initial_cloud/points`` and save its distance
+    grid ``initial_cloud/grid``; attribute ``table_plane`` is the cloud's :func:`dominant_plane` (None when the
+    world is not gravity-aligned or has no horizontal plane)."""
     with writing_step(static.store, "initial_cloud", params.model_dump(mode="json"), fingerprint) as (store, group, attrs):
         end = int(store.root["static"].attrs["static_end_frame"])
         stop = max(1, end - int(round(guard_s * store.fps)))
@@ -213,5 +262,8 @@ def initial_cloud_task(static: StoreRef, camera: StoreRef, params: InitialCloudP
         grid = DistanceGrid.build(points, params.voxel_m, params.grid_margin_m, params.max_grid_cells)
         group.create_array("points", data=points)
         group.create_array("grid", data=grid.values.astype(np.float16), chunks=(min(64, grid.values.shape[0]), *grid.values.shape[1:]))
-        attrs.update(grid_origin=grid.origin.tolist(), grid_cell=grid.cell, fused_frames=stop, num_points=len(points))
+        # only a gravity-aligned world has a known up (odometry without an IMU keeps the first camera's frame)
+        gravity_aligned = store.root[CAMERA_GROUP].attrs.get("world", "gravity-aligned") == "gravity-aligned"
+        plane = dominant_plane(points, params.voxel_m) if gravity_aligned else None
+        attrs.update(grid_origin=grid.origin.tolist(), grid_cell=grid.cell, fused_frames=stop, num_points=len(points), table_plane=None if plane is None else plane.tolist())
     return StoreRef(store=static.store, group="initial_cloud", fingerprint=fingerprint)

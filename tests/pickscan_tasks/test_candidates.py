@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
 
-from pickscan_tasks.candidates import candidate_mask, choose_blob, depth_edges, edge_neighbours, fingertip_mask, fingertip_static_distance, split_blobs
+from pickscan_tasks.candidates import candidate_mask, choose_blob, depth_edges, edge_neighbours, fingertip_mask, fingertip_static_distance, on_plane, split_blobs
 from pickscan_tasks.config import CandidateParams
 
 NAN = np.nan
@@ -275,6 +275,27 @@ def test_candidate_excludes_dilated_arm_and_keeps_nearest_blob():
     assert candidate_mask(moving, arm, pts, params).d_object == pytest.approx(0.02)
     out_of_reach = candidate_mask(moving, arm, pts, params.model_copy(update={"max_fingertip_distance_m": 0.015}))
     assert not out_of_reach.mask.any() and out_of_reach.d_object == math.inf
+
+
+def test_on_plane_hand_values():
+    pts = np.array([[[0, 0, 1.0], [0, 0, 1.009], [0, 0, 1.011], [NAN, NAN, NAN]]], np.float32)
+    np.testing.assert_array_equal(on_plane(pts, np.array([0, 0, -1.0, 1.0]), 0.01), [[True, True, False, False]])
+
+
+def test_candidate_never_takes_the_table():
+    moving, arm, pts = candidate_scene()  # every point lies on the plane z = 1
+    lifted = pts.copy()
+    lifted[5:10, 8:12, 2] = 0.97  # the held object, 3 cm off that plane
+    params = CandidateParams(min_blob_fraction=10 / 400, arm_dilation_px=1, depth_edge_m=0.5)
+    table = np.array([0, 0, 1.0, -1.0])
+    cand = candidate_mask(moving, arm, lifted, params, table_plane=table).mask
+    expected = np.zeros((20, 20), dtype=bool)
+    expected[5:9, 8:12] = True
+    np.testing.assert_array_equal(cand, expected)
+    # with the object on the table too, nothing is left; without a plane (or tolerance 0) the table blob wins
+    assert not candidate_mask(moving, arm, pts, params, table_plane=table).mask.any()
+    assert candidate_mask(moving, arm, pts, params).mask.sum() == 16
+    assert candidate_mask(moving, arm, pts, params.model_copy(update={"table_plane_m": 0.0}), table_plane=table).mask.sum() == 16
 
 
 def test_candidate_without_dilation_keeps_row_next_to_arm():

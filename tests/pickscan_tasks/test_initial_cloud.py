@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pickscan_tasks.initial_cloud import DistanceGrid, VoxelAccumulator, voxel_keys, world_points
+from pickscan_tasks.initial_cloud import DistanceGrid, VoxelAccumulator, dominant_plane, voxel_keys, world_points
 
 
 def test_world_points_pins_pixel_to_point():
@@ -67,3 +67,33 @@ def test_distance_grid_coarsens_to_respect_the_cell_budget():
     grid = DistanceGrid.build(cloud, voxel=0.01, margin=0.0, max_cells=1_000_000)
     assert grid.values.size <= 1_000_000 and grid.cell > 0.01
     assert grid.distance(np.array([[1.0, 1.0, 1.0]], np.float32))[0] == pytest.approx(np.sqrt(3.0), abs=grid.cell)
+
+
+def test_dominant_plane_finds_the_table_under_objects():
+    rng = np.random.default_rng(3)
+    table = np.column_stack([rng.uniform(-1, 1, 3000), np.full(3000, 0.7), rng.uniform(0, 2, 3000)])  # y = 0.7
+    table[:, 1] += rng.normal(0, 0.002, 3000)
+    box = rng.uniform([0.1, 0.71, 0.5], [0.3, 0.9, 0.7], (1500, 3))  # an object on it
+    wall = np.column_stack([rng.uniform(-1, 1, 1000), rng.uniform(0.7, 2, 1000), np.full(1000, 2.0)])
+    plane = dominant_plane(np.concatenate([table, box, wall]), tolerance=0.01)
+    normal, d = plane[:3], plane[3]
+    assert np.linalg.norm(normal) == pytest.approx(1.0)
+    np.testing.assert_allclose(normal, [0, 1, 0], atol=0.01)  # pointing up
+    assert d == pytest.approx(-0.7, abs=0.002)  # y - 0.7 = 0
+    assert dominant_plane(np.zeros((2, 3)), 0.01) is None
+
+
+def test_dominant_plane_ignores_a_bigger_wall():
+    rng = np.random.default_rng(4)
+    table = np.column_stack([rng.uniform(-1, 1, 1000), np.full(1000, 0.7), rng.uniform(0, 2, 1000)])
+    wall = np.column_stack([rng.uniform(-1, 1, 4000), rng.uniform(0.7, 2, 4000), np.full(4000, 2.0)])
+    np.testing.assert_allclose(dominant_plane(np.concatenate([table, wall]), 0.01), [0, 1, 0, -0.7], atol=0.01)
+
+
+def test_dominant_plane_follows_a_table_slightly_off_level():
+    rng = np.random.default_rng(5)
+    xz = rng.uniform(0, 1, (3000, 2))
+    tilted = np.column_stack([xz[:, 0], 0.5 + 0.017 * xz[:, 0], xz[:, 1]])  # 1 degree: 1.7 cm over a metre
+    plane = dominant_plane(tilted, 0.01)
+    assert np.abs(tilted @ plane[:3] + plane[3]).max() < 1e-6
+    assert np.degrees(np.arccos(plane[1])) == pytest.approx(np.degrees(np.arctan(0.017)), abs=0.01)
