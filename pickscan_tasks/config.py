@@ -281,11 +281,12 @@ class BestFrameParams(Section):
     iou_threshold: float = Field(0.75, ge=0, le=1)
     """Consecutive candidate masks with IoU above this are stable (reference: 0.75)."""
 
-    rule: Literal["largest_stable", "longest_run"] = "largest_stable"
-    """``largest_stable``: the stable frame with the largest candidate mask. ``longest_run`` (the reference): the
-    highest-IoU frame of the longest stable run, which is usually the grasp, when the fingers still cover the
-    object and it has not moved (best-frame IoU with the true mask on twice s0 and paper-2 s0, 6 objects:
-    longest_run 0.59-0.94, mean 0.80; largest_stable 0.83-0.87, mean 0.85)."""
+    rule: Literal["longest_run", "largest_stable"] = "longest_run"
+    """``longest_run`` (the reference): the highest-IoU frame of the longest stable run. ``largest_stable``: the
+    stable frame with the largest candidate mask; it avoids the grasp, when the fingers still cover the
+    object, but takes any large wrong blob that stays put (a wall patch beside the hand). Best-frame IoU with
+    the true mask, 16 objects of paper-1 s0/s1, paper-2 s0, twice, clutter, lego-grid: longest_run mean 0.73,
+    min 0.25; largest_stable mean 0.65, with 0.00 for all three objects of paper-1 s1."""
 
 
 class EvaluationParams(Section):

@@ -273,8 +273,8 @@ def prefix_masks(sizes) -> np.ndarray:
     return masks
 
 
-THRESHOLD = BestFrameParams(rule="longest_run")  # 0.75, the reference's rule
-LARGEST = BestFrameParams()  # 0.75, largest_stable
+THRESHOLD = BestFrameParams()  # 0.75, longest_run (the reference's rule)
+LARGEST = BestFrameParams(rule="largest_stable")
 
 
 def test_longest_run_tie_goes_to_earliest_and_its_last_pair_counts():
