@@ -344,8 +344,10 @@ class TrackingParams(Section):
     centre_frames: int = Field(5, ge=1)
     """Frames of candidate points that locate the object at its interaction's start (and end)."""
 
-    place_window_s: float = Field(2.0, gt=0)
-    """Seconds before the interaction (and after it) whose points near the object show where it rests."""
+    place_window_s: float = Field(15.0, gt=0)
+    """Seconds before the interaction (and after it) whose points near the object show where it rests. Long
+    enough to hold the views of the whole rest (the camera circles the table; twice s0: the mug's resting
+    IoU 0.45 -> 0.70 from 2 s to 15 s, the sides seen only early on were missing)."""
 
     place_guard_s: float = Field(0.3, ge=0)
     """Those windows stop this long before the interaction starts (and begin this long after it ends): the

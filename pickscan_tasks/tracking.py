@@ -114,6 +114,12 @@ class MaskTracker(Protocol):
     NaN poses; the geometric tracker below also returns object-to-world poses.
     """
 
+    def _rest_mask(self, video: VideoSource, frame: Frame, place: ObjectModel | None) -> np.ndarray | None:
+        """The mask of a resting place (world points) in ``frame``; None when there is none or it is empty."""
+        if place is None or not len(place):
+            return None
+        return self._mask(video, frame, place, np.eye(4))[0]
+
     def track(self, video: VideoSource, seed: TrackSeed, write_masks: Callable[[int, np.ndarray], None]) -> np.ndarray:
         """Track ``seed`` through ``video``; call ``write_masks(start, masks)`` with (n,h,w) bool masks of frames
         ``start .. start+n-1`` for chunk-aligned, consecutive ranges covering the video; return (T,4,4)
@@ -662,20 +668,27 @@ class GeometricTracker:
         out[view.box] = near | (no_depth & (np.isfinite(view.rendered) | filled))
         return out, False
 
+    def _rest_mask(self, video: VideoSource, frame: Frame, place: ObjectModel | None) -> np.ndarray | None:
+        """The mask of a resting place (world points) in ``frame``; None when there is none or it is empty."""
+        if place is None or not len(place):
+            return None
+        return self._mask(video, frame, place, np.eye(4))[0]
+
     def track(self, video: VideoSource, seed: TrackSeed, write_masks: Callable[[int, np.ndarray], None]) -> np.ndarray:
         started, cpu_started = time.perf_counter(), time.thread_time()
         p = self.params
         T = video.num_frames
         poses = np.full((T, 4, 4), np.nan)
-        identity = np.eye(4)
         model, origin = self._seed(video, seed)
         before = after = None
         if origin is not None and len(model):
             b = seed.best_frame
             poses[b] = _translation(origin)
+            # the places' reach comes from the seed: the grown model can hold hand points far from the object,
+            # and a reach that large takes in its neighbours on the table
+            radius = float(np.linalg.norm(model.points, axis=1).max()) + p.place_margin_m
             self._follow(video, model, range(b + 1, seed.end + 1), poses, poses[b])
             self._follow(video, model, range(b - 1, seed.start - 1, -1), poses, poses[b])
-            radius = float(np.linalg.norm(model.points, axis=1).max()) + p.place_margin_m
             window = max(1, int(round(p.place_window_s * video.fps)))
             guard = int(round(p.place_guard_s * video.fps))
             stride = max(1, int(round(video.fps / p.place_fps)))
@@ -701,9 +714,13 @@ class GeometricTracker:
                     if gone:
                         poses[t] = np.nan
                     mask = self._with_candidate(frame, mask)
+                    if mask is None:
+                        # neither pose nor candidate: the detected span can start before the lift and end after
+                        # the put-down, so the object may still (already) rest in its place; the place's mask is
+                        # empty when the depth sees through it
+                        mask = self._rest_mask(video, frame, before if t < seed.best_frame else after)
                 else:
-                    place = before if t < seed.start else after
-                    mask = self._mask(video, frame, place, identity)[0] if place is not None and len(place) else None
+                    mask = self._rest_mask(video, frame, before if t < seed.start else after)
                 if mask is not None:
                     out[t - a] = mask
                     masked += 1

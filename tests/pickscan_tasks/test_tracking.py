@@ -163,6 +163,44 @@ def test_tracks_an_object_lifted_put_down_and_left_out_of_view():
     assert lifted == pytest.approx([0.0, -0.15, 0.0], abs=0.01)  # tracked through the interaction (measured -0.154)
 
 
+def _track(scene: _Scene, seed: TrackSeed, params: TrackingParams) -> tuple[np.ndarray, np.ndarray]:
+    """(T,h,w) masks and the per-frame IoU with the truth (1 where both are empty)."""
+    masks = np.zeros((T, H, W), bool)
+
+    def write(a: int, m: np.ndarray) -> None:
+        masks[a : a + len(m)] = m
+
+    GeometricTracker(params, rho_m=0.02).track(scene, seed, write)
+    truth = np.stack([scene.truth(t) for t in range(T)])
+    union = (masks | truth).reshape(T, -1).sum(axis=1)
+    return masks, np.where(union > 0, (masks & truth).reshape(T, -1).sum(axis=1) / np.maximum(union, 1), 1.0)
+
+
+def test_a_detected_span_starting_before_the_lift_keeps_the_resting_mask():
+    # discovery opened the interaction 6 frames before the hand lifts the object: no candidate and no motion
+    # there, so no pose; the object still rests in its place and its mask must not be empty
+    _, iou = _track(_Scene(), TrackSeed(id=0, start=START - 6, end=END, best_frame=BEST), TrackingParams(place_window_s=1.0))
+    assert iou[START - 6 : START].min() >= 0.9  # measured 1.00; empty masks (0.00) before the fallback
+
+
+class _PeekingScene(_Scene):
+    """The camera looks 0.27 m to the side from frame 5 until the interaction: the object is half out of the
+    image in the seconds before the hand takes it, in full view before that."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.cameras[5:START, 0, 3] += 0.27
+
+
+def test_the_resting_place_is_learnt_from_the_whole_rest_not_only_the_last_seconds():
+    scene = _PeekingScene()
+    seed = TrackSeed(id=0, start=START, end=END, best_frame=BEST)
+    _, iou = _track(scene, seed, TrackingParams())
+    assert iou[:5].min() >= 0.9  # measured 1.00
+    _, iou_short = _track(scene, seed, TrackingParams(place_window_s=1.0))
+    assert iou_short[:5].max() < 0.7  # the part seen in the last second only (measured 0.42)
+
+
 def test_a_duplicates_poses_are_reexpressed_in_the_survivors_object_frame():
     from pickscan_tasks.tracking import _reframed
 
