@@ -371,9 +371,10 @@ class TrackingParams(Section):
     vanish_min_frames: int = Field(2, ge=1)
     """A point of the place before is the object's when this many sampled interaction frames see through it."""
 
-    vanish_fraction: float = Field(0.2, ge=0, le=1)
-    """...and in at least this fraction of the frames that see through or onto it (a slowly lifted object
-    still covers part of its old place for a while)."""
+    vanish_fraction: float = Field(0.5, ge=0, le=1)
+    """...and in at least this fraction of the frames that see through or onto it from the first frame that
+    sees through it on (a point of the table is seen through now and then, an empty place stays empty; twice
+    s0: the neighbouring brick's points fell in the mug's place at 0.2 of all frames)."""
 
     place_match_m: float = Field(0.015, gt=0)
     """The tracked pose at the interaction's start (end) holds before (after) it when the resting place's

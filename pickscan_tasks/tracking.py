@@ -616,11 +616,14 @@ class GeometricTracker:
         return best if best is not None and len(best) else None
 
     def _vanished(self, video: VideoSource, place: ObjectModel, frames: range) -> ObjectModel:
-        """The points of ``place`` that ``frames`` see through (depth behind them) often enough: where the object
-        stood before the hand took it away (the table around it is seen on, never through)."""
+        """The points of ``place`` that ``frames`` (in time order) see through (depth behind them) often enough
+        once they were first seen through: where the object stood before the hand took it away. The place
+        stays empty once the object has left it, while the table around it is seen on, and through only now
+        and then (where the depth jumps at a grazing angle or the camera pose is off by a pixel); counting from
+        the first time a point is seen through lets an object that leaves its place late still vanish."""
         p = self.params
         through = np.zeros(len(place), np.int64)
-        on = np.zeros(len(place), np.int64)
+        on_after = np.zeros(len(place), np.int64)
         for t in frames:
             f = video.frame(t)
             w2c = invert_rigid(f.camera)
@@ -630,8 +633,8 @@ class GeometricTracker:
             d = f.depth[v, u].astype(np.float64)
             with np.errstate(invalid="ignore"):
                 through += ok & (d > cam[:, 2] + p.vanish_margin_m)
-                on += ok & (np.abs(d - cam[:, 2]) <= p.surface_tolerance_m)
-        keep = (through >= p.vanish_min_frames) & (through >= p.vanish_fraction * (through + on))
+                on_after += ok & (through > 0) & (np.abs(d - cam[:, 2]) <= p.surface_tolerance_m)
+        keep = (through >= p.vanish_min_frames) & (through >= p.vanish_fraction * (through + on_after))
         gone = ObjectModel(place.voxel, 1)
         gone.add(place.points[keep], place.normals[keep])
         gone.rebuild()

@@ -201,6 +201,31 @@ def test_the_resting_place_is_learnt_from_the_whole_rest_not_only_the_last_secon
     assert iou_short[:5].max() < 0.7  # the part seen in the last second only (measured 0.42)
 
 
+class _FlickeringNeighbourScene(_Scene):
+    """A second slab stands 1.5 cm beside the object, never moved; every 4th frame its depth drops out to the
+    wall behind (as a table's depth does now and then at a grazing angle)."""
+
+    def neighbour(self, t: int) -> np.ndarray:
+        u, v = np.meshgrid(np.arange(W), np.arange(H))
+        x = (u - K[0, 2]) / K[0, 0] * OBJECT_Z + self.cameras[t][0, 3]
+        y = (v - K[1, 2]) / K[1, 1] * OBJECT_Z
+        return (x >= SQUARE + 0.015) & (x <= SQUARE + 0.04) & (np.abs(y) <= SQUARE)
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        if t % 4:
+            f.depth[self.neighbour(t)] = OBJECT_Z
+        return f
+
+
+def test_a_neighbour_seen_through_now_and_then_is_not_part_of_the_resting_place():
+    scene = _FlickeringNeighbourScene()
+    masks, iou = _track(scene, TrackSeed(id=0, start=START, end=END, best_frame=BEST), TrackingParams())
+    solid = [t for t in range(START) if t % 4]
+    assert not any((masks[t] & scene.neighbour(t)).any() for t in solid)
+    assert iou[solid].min() >= 0.9  # measured 1.00
+
+
 def test_a_duplicates_poses_are_reexpressed_in_the_survivors_object_frame():
     from pickscan_tasks.tracking import _reframed
 
