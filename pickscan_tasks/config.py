@@ -365,6 +365,11 @@ class TrackingParams(Section):
     place_min_views: int = Field(3, ge=1)
     """A resting place's voxel must be seen in this many sampled frames (the moving hand is not)."""
 
+    place_link_m: float = Field(0.015, gt=0)
+    """A resting place keeps only its largest piece of points linked by neighbours closer than this (2.5
+    place voxels; twice s0: the top of the brick next to the mug, seen through where the camera pose is off,
+    fell in the mug's place)."""
+
     vanish_margin_m: float = Field(0.02, gt=0)
     """During the interaction the depth must lie this far behind a point of the place before for it to be seen through."""
 
@@ -404,6 +409,25 @@ class TrackingParams(Section):
 
     min_mask_px: int = Field(15, ge=1)
     """Masks with fewer surface pixels are empty (a sliver at the image border or behind the hand)."""
+
+    colour_bins: int = Field(32, ge=4, le=64)
+    """Chroma levels of the object's colour model (as the arm's, ``arm.color_bins``)."""
+
+    colour_gap_px: int = Field(3, ge=1)
+    """The colour model's surroundings start this many pixels outside the best frame's mask (the mixed
+    outline belongs to neither side)..."""
+
+    colour_surround_px: int = Field(12, ge=2)
+    """...and end this far out (the table, the wall and the neighbours an object is seen against)."""
+
+    colour_ring_px: int = Field(4, ge=0)
+    """Each frame's mask grows by at most this many pixels into object-coloured pixels: its outline, the
+    parts near the table and the pixels without depth (twice s0: the brick's dark faces lose their depth;
+    the mask tracked on depth alone missed them; 0 turns the growth off)."""
+
+    colour_min_log_odds: float = Field(0.5)
+    """A pixel joins when its colour's log-odds, object vs surroundings, exceed this (twice s0: the visible
+    IoU of the mug 0.46 -> 0.55 and of the brick 0.42 -> 0.66 with 0.5 on masks tracked from depth)."""
 
     nms_stride: int = Field(10, ge=1)
     """Containment is measured on every this-many-th frame (reference: 10)."""

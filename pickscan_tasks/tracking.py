@@ -17,6 +17,9 @@ The object is rigid, the camera poses are known and the object only moves while 
   silhouette and is not arm. Pixels where the depth lies behind the rendered surface are evidence that the
   object is not there; when they outweigh the surface pixels the mask is empty (the object was taken away,
   or the pose is lost), as it is when the silhouette leaves the image. A hand in front gives a partial mask.
+* **boundary**: depth alone misses the outline (mixed depth at the silhouette), the parts close to the table
+  and pixels without depth (dark or shiny surfaces); a colour model of the object against its surroundings,
+  learnt at the best frame, adds the object-coloured pixels next to each mask.
 
 Pure functions and small classes on numpy arrays; the store is read through :class:`VideoSource`.
 Conventions: metres; OpenCV camera axes; poses are 4x4, camera-to-world for the camera and
@@ -35,9 +38,12 @@ import cv2
 import numpy as np
 from prefect import task
 from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from pickscan_tasks.arm import ColourModel
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
@@ -72,17 +78,18 @@ class TrackSeed:
 @dataclass
 class Frame:
     """One frame's inputs: (h,w) float32 depth (NaN = none), (h,w) bool arm and candidate masks, (h,w) float16
-    distance to the initial cloud (metres, NaN = no point), (4,4) camera-to-world."""
+    distance to the initial cloud (metres, NaN = no point), (4,4) camera-to-world, (h,w,3) uint8 RGB."""
 
     depth: np.ndarray
     arm: np.ndarray
     candidate: np.ndarray
     distance: np.ndarray
     camera: np.ndarray
+    rgb: np.ndarray
 
 
 class VideoSource:
-    """Frame access to a scan store's depth, arm and candidate masks, distances to the initial cloud and
+    """Frame access to a scan store's depth, RGB, arm and candidate masks, distances to the initial cloud and
     refined camera poses, one cached chunk per array (tracking walks frames in order, forwards or backwards)."""
 
     def __init__(self, store: ScanStore) -> None:
@@ -92,7 +99,7 @@ class VideoSource:
         self.chunk = store.chunk_frames
         self.cameras = np.asarray(store.root["poses"]["refined"][...])
         self.fps = store.fps
-        self._arrays = {"depth": store.input["depth"], "arm": store.root["arm"]["mask"], "candidate": store.root["candidates"]["mask"], "distance": store.root["moving"]["distance"]}
+        self._arrays = {"depth": store.input["depth"], "rgb": store.input["rgb"], "arm": store.root["arm"]["mask"], "candidate": store.root["candidates"]["mask"], "distance": store.root["moving"]["distance"]}
         self._cache: dict[str, tuple[int, np.ndarray]] = {}
 
     def _get(self, name: str, t: int) -> np.ndarray:
@@ -104,7 +111,7 @@ class VideoSource:
         return hit[1][t - c * self.chunk]
 
     def frame(self, t: int) -> Frame:
-        return Frame(self._get("depth", t), self._get("arm", t), self._get("candidate", t), self._get("distance", t), self.cameras[t])
+        return Frame(self._get("depth", t), self._get("arm", t), self._get("candidate", t), self._get("distance", t), self.cameras[t], self._get("rgb", t))
 
 
 class MaskTracker(Protocol):
@@ -298,6 +305,74 @@ def icp_to_segment(
         if np.linalg.norm(step[:3]) < 1e-4 and np.linalg.norm(step[3:]) < 1e-4:
             break
     return IcpResult(pose=T, inliers=inliers, visible=len(model))
+
+
+def largest_cluster(points: np.ndarray, link_m: float) -> np.ndarray:
+    """Indices of the largest group of (N,3) points joined by chains of neighbours closer than ``link_m``
+    (metres); empty for no points."""
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    pairs = cKDTree(points).query_pairs(link_m, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    return np.flatnonzero(labels == np.bincount(labels).argmax())
+
+
+# ---------------------------------------------------------------------------------------------- colour
+
+
+def learn_object_colours(rgb: np.ndarray, mask: np.ndarray, excluded: np.ndarray, ring_px: tuple[int, int], bins: int) -> ColourModel | None:
+    """Colour model of an object against its surroundings in one frame: the mask (eroded by a pixel, the
+    mixed outline stays out) against the ring ``ring_px[0] .. ring_px[1]`` pixels around it.
+
+    Args:
+        rgb: (h,w,3) uint8.
+        mask: (h,w) bool the object.
+        excluded: (h,w) bool pixels in neither sample (the arm).
+        ring_px: inner and outer distance of the surroundings' ring, pixels (square kernels).
+        bins: chroma levels of :class:`~pickscan_tasks.arm.ColourModel`.
+
+    Returns:
+        The model (log-odds object vs surroundings), None when either sample is empty.
+    """
+    inside = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~excluded
+    ring = _dilate(mask, ring_px[1]) & ~_dilate(mask, ring_px[0]) & ~excluded
+    if not inside.any() or not ring.any():
+        return None
+    return ColourModel.learn(rgb[inside], rgb[ring], bins)
+
+
+def grow_by_colour(mask: np.ndarray, rgb: np.ndarray, excluded: np.ndarray, colours: ColourModel, ring_px: int, min_log_odds: float) -> np.ndarray:
+    """The mask grown into the object-coloured pixels around it: pixels within ``ring_px`` of it whose colour
+    log-odds exceed ``min_log_odds`` join when they connect to it (8-connected); the mask's holes are filled.
+
+    Args:
+        mask: (h,w) bool.
+        rgb: (h,w,3) uint8.
+        excluded: (h,w) bool pixels that never join (the arm).
+        colours: object-vs-surroundings model (:func:`learn_object_colours`).
+        ring_px: how far the mask may grow, pixels (square kernel).
+        min_log_odds: colour evidence needed to join.
+
+    Returns:
+        (h,w) bool, a superset of ``mask`` minus ``excluded``.
+    """
+    box = _bbox(mask, ring_px + 1)
+    if box is None:
+        return mask
+    m = mask[box]
+    out = mask.copy()
+    join = _dilate(m, ring_px) & ~m & ~excluded[box]
+    if join.any():
+        join[join] = colours.score(rgb[box][join]) > min_log_odds
+    labels, _ = ndimage.label(m | join, structure=np.ones((3, 3), bool))
+    touched = np.unique(labels[m])
+    grown = np.isin(labels, touched[touched > 0])
+    # holes of the mask before it grew (pixels without depth inside the object): holes closed by the growth
+    # can be a neighbour whose outline the ring traced
+    out[box] = grown | (ndimage.binary_fill_holes(m) & ~excluded[box])
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- the model
@@ -609,10 +684,18 @@ class GeometricTracker:
         place.rebuild()
         return place
 
-    @staticmethod
-    def _largest(places) -> ObjectModel | None:
-        """The place with the most points; None when there is none with any."""
-        best = max(places, key=len, default=None)
+    def _largest(self, places) -> ObjectModel | None:
+        """The largest piece (:func:`largest_cluster`) of each place, and of those the one with the most points;
+        None when there is none with any. A place is one piece: what else falls in its reach (a neighbour on
+        the table, stray points) lies apart from it."""
+        pieces = []
+        for place in places:
+            keep = largest_cluster(place.points, self.params.place_link_m)
+            piece = ObjectModel(place.voxel, 1)
+            piece.add(place.points[keep], place.normals[keep])
+            piece.rebuild()
+            pieces.append(piece)
+        best = max(pieces, key=len, default=None)
         return best if best is not None and len(best) else None
 
     def _vanished(self, video: VideoSource, place: ObjectModel, frames: range) -> ObjectModel:
@@ -683,6 +766,8 @@ class GeometricTracker:
         T = video.num_frames
         poses = np.full((T, 4, 4), np.nan)
         model, origin = self._seed(video, seed)
+        best = video.frame(seed.best_frame)
+        colours = learn_object_colours(best.rgb, best.candidate, _dilate(best.arm, p.arm_dilation_px), (p.colour_gap_px, p.colour_surround_px), p.colour_bins)
         before = after = None
         if origin is not None and len(model):
             b = seed.best_frame
@@ -725,6 +810,8 @@ class GeometricTracker:
                 else:
                     mask = self._rest_mask(video, frame, before if t < seed.start else after)
                 if mask is not None:
+                    if colours is not None:
+                        mask = grow_by_colour(mask, frame.rgb, _dilate(frame.arm, p.arm_dilation_px), colours, p.colour_ring_px, p.colour_min_log_odds)
                     out[t - a] = mask
                     masked += 1
             write_masks(a, out)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.tracking import (
@@ -13,8 +14,11 @@ from pickscan_tasks.tracking import (
     ObjectModel,
     TrackSeed,
     _responsible,
+    grow_by_colour,
     icp_to_segment,
     image_normals,
+    largest_cluster,
+    learn_object_colours,
     render_depth,
 )
 
@@ -84,6 +88,43 @@ def test_object_model_keeps_voxels_seen_often_enough():
     assert np.allclose(model.normals[np.argmin(model.points[:, 0])], [0, 0, 1])
 
 
+def test_largest_cluster_follows_chains_of_neighbours():
+    chain = np.array([[0.0, 0, 0], [0.01, 0, 0], [0.02, 0, 0], [0.03, 0, 0]])  # 1 cm steps: one piece
+    apart = np.array([[0.10, 0, 0], [0.10, 0.01, 0]])  # 7 cm from the chain's end
+    assert largest_cluster(np.concatenate([apart, chain]), link_m=0.015).tolist() == [2, 3, 4, 5]
+    assert largest_cluster(chain, link_m=0.005).size == 1  # no links: one point is the largest piece
+    assert largest_cluster(np.zeros((0, 3)), link_m=0.015).size == 0
+
+
+def _colour_case() -> tuple[np.ndarray, np.ndarray]:
+    """A 14x14 image: a red 6x6 square (rows and columns 3..8) and a red 2x2 blob (rows 11..12, columns
+    11..12) on a beige ground; and the square's true mask."""
+    rgb = np.zeros((14, 14, 3), np.uint8)
+    rgb[:] = WALL_RGB
+    rgb[3:9, 3:9] = OBJECT_RGB
+    rgb[11:13, 11:13] = OBJECT_RGB
+    truth = np.zeros((14, 14), bool)
+    truth[3:9, 3:9] = True
+    return rgb, truth
+
+
+def test_grow_by_colour_takes_the_outline_back_and_nothing_apart():
+    rgb, truth = _colour_case()
+    none = np.zeros_like(truth)
+    colours = learn_object_colours(rgb, truth, none, (2, 4), bins=32)
+    inner = np.zeros_like(truth)
+    inner[4:8, 4:8] = True  # the depth missed the square's outline
+    inner[5, 5] = False  # and one pixel inside it
+    assert (grow_by_colour(inner, rgb, none, colours, ring_px=2, min_log_odds=0.5) == truth).all()  # the blob is 3 px away
+    excluded = np.zeros_like(truth)
+    excluded[3, 3:9] = True  # an arm over the top row
+    assert (grow_by_colour(inner, rgb, excluded, colours, ring_px=2, min_log_odds=0.5) == (truth & ~excluded)).all()
+    filled = inner.copy()
+    filled[5, 5] = True
+    assert (grow_by_colour(inner, rgb, none, colours, ring_px=0, min_log_odds=0.5) == filled).all()  # no growth, holes filled
+    assert learn_object_colours(rgb, none, none, (2, 4), bins=32) is None  # no object sample
+
+
 def test_responsible_interaction_is_the_first_not_yet_ended():
     members = [{"id": 4, "start": 10, "end": 20}, {"id": 7, "start": 50, "end": 60}]
     assert _responsible(members, np.array([0, 20, 21, 60, 99])).tolist() == [0, 0, 1, 1, 1]
@@ -94,6 +135,7 @@ def test_responsible_interaction_is_the_first_not_yet_ended():
 FPS, T, START, END, BEST = 10.0, 70, 24, 38, 31
 SQUARE = 0.05  # half-width of the object's front face, metres
 WALL_Z, OBJECT_Z = 1.0, 0.5
+OBJECT_RGB, WALL_RGB = (200, 30, 30), (180, 150, 110)
 
 
 def _object_offset(t: int) -> float:
@@ -135,6 +177,7 @@ class _Scene:
             candidate=obj & (START <= t <= END),
             distance=np.where(moved, 0.5, 0.0).astype(np.float16),
             camera=self.cameras[t],
+            rgb=np.where(obj[..., None], OBJECT_RGB, WALL_RGB).astype(np.uint8),
         )
 
 
@@ -197,8 +240,8 @@ def test_the_resting_place_is_learnt_from_the_whole_rest_not_only_the_last_secon
     seed = TrackSeed(id=0, start=START, end=END, best_frame=BEST)
     _, iou = _track(scene, seed, TrackingParams())
     assert iou[:5].min() >= 0.9  # measured 1.00
-    _, iou_short = _track(scene, seed, TrackingParams(place_window_s=1.0))
-    assert iou_short[:5].max() < 0.7  # the part seen in the last second only (measured 0.42)
+    _, iou_short = _track(scene, seed, TrackingParams(place_window_s=1.0, colour_ring_px=0))
+    assert iou_short[:5].max() < 0.7  # the part seen in the last second only (measured 0.42 without colour)
 
 
 class _FlickeringNeighbourScene(_Scene):
@@ -224,6 +267,28 @@ def test_a_neighbour_seen_through_now_and_then_is_not_part_of_the_resting_place(
     solid = [t for t in range(START) if t % 4]
     assert not any((masks[t] & scene.neighbour(t)).any() for t in solid)
     assert iou[solid].min() >= 0.9  # measured 1.00
+
+
+class _MixedOutlineScene(_Scene):
+    """The object's outline pixels (one pixel wide) carry the wall's depth, as mixed pixels at a silhouette do."""
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        obj = self.truth(t)
+        outline = obj & ~ndimage.binary_erosion(obj)
+        f.depth[outline] = WALL_Z
+        f.distance[outline] = 0.0
+        return f
+
+
+def test_the_outline_without_depth_is_taken_back_by_colour():
+    scene = _MixedOutlineScene()
+    seed = TrackSeed(id=0, start=START, end=END, best_frame=BEST)
+    resting = [t for t in range(T) if not START <= t <= END and scene.truth(t).sum() >= 100]  # in full view
+    _, iou = _track(scene, seed, TrackingParams(place_window_s=1.0))
+    assert iou[resting].min() >= 0.9  # measured 1.00
+    _, depth_only = _track(scene, seed, TrackingParams(place_window_s=1.0, colour_ring_px=0))
+    assert depth_only[resting].max() < 0.9  # the outline missed
 
 
 def test_a_duplicates_poses_are_reexpressed_in_the_survivors_object_frame():
