@@ -429,6 +429,11 @@ class TrackingParams(Section):
     """A pixel joins when its colour's log-odds, object vs surroundings, exceed this (twice s0: the visible
     IoU of the mug 0.46 -> 0.55 and of the brick 0.42 -> 0.66 with 0.5 on masks tracked from depth)."""
 
+    held_reach_px: int = Field(3, ge=0)
+    """In an interaction frame without pose and candidate the mask is the object-coloured pixels off the
+    initial scene in pieces that come this close to the arm (the object in the hand; twice s0: 0.42 mean
+    IoU on the mug's frames that were empty)."""
+
     nms_stride: int = Field(10, ge=1)
     """Containment is measured on every this-many-th frame (reference: 10)."""
 

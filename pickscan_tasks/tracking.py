@@ -121,12 +121,6 @@ class MaskTracker(Protocol):
     NaN poses; the geometric tracker below also returns object-to-world poses.
     """
 
-    def _rest_mask(self, video: VideoSource, frame: Frame, place: ObjectModel | None) -> np.ndarray | None:
-        """The mask of a resting place (world points) in ``frame``; None when there is none or it is empty."""
-        if place is None or not len(place):
-            return None
-        return self._mask(video, frame, place, np.eye(4))[0]
-
     def track(self, video: VideoSource, seed: TrackSeed, write_masks: Callable[[int, np.ndarray], None]) -> np.ndarray:
         """Track ``seed`` through ``video``; call ``write_masks(start, masks)`` with (n,h,w) bool masks of frames
         ``start .. start+n-1`` for chunk-aligned, consecutive ranges covering the video; return (T,4,4)
@@ -373,6 +367,30 @@ def grow_by_colour(mask: np.ndarray, rgb: np.ndarray, excluded: np.ndarray, colo
     # can be a neighbour whose outline the ring traced
     out[box] = grown | (ndimage.binary_fill_holes(m) & ~excluded[box])
     return out
+
+
+def held_by_colour(rgb: np.ndarray, moved: np.ndarray, arm: np.ndarray, colours: ColourModel, reach_px: int, min_log_odds: float) -> np.ndarray:
+    """The object-coloured pieces off the initial scene that touch the hand: what a hand holds when neither
+    the tracked pose nor the candidate shows it.
+
+    Args:
+        rgb: (h,w,3) uint8.
+        moved: (h,w) bool pixels off the initial scene (distance to it >= rho).
+        arm: (h,w) bool the (dilated) arm; never part of the result.
+        colours: object-vs-surroundings model (:func:`learn_object_colours`).
+        reach_px: a piece belongs to the hand when it comes this close to the arm, pixels (square kernel).
+        min_log_odds: colour evidence a pixel needs.
+
+    Returns:
+        (h,w) bool: the 8-connected pieces of object-coloured, moved, non-arm pixels within ``reach_px`` of
+        the arm.
+    """
+    sel = moved & ~arm
+    if sel.any():
+        sel[sel] = colours.score(rgb[sel]) > min_log_odds
+    labels, _ = ndimage.label(sel, structure=np.ones((3, 3), bool))
+    touching = np.unique(labels[_dilate(arm, reach_px) & sel])
+    return np.isin(labels, touching[touching > 0])
 
 
 # ---------------------------------------------------------------------------------------------- the model
@@ -754,6 +772,14 @@ class GeometricTracker:
         out[view.box] = near | (no_depth & (np.isfinite(view.rendered) | filled))
         return out, False
 
+    def _held(self, frame: Frame, colours: ColourModel) -> np.ndarray | None:
+        """An interaction frame's mask from colour alone (:func:`held_by_colour`); None when it is too small."""
+        p = self.params
+        with np.errstate(invalid="ignore"):
+            moved = np.asarray(frame.distance, np.float32) >= self.rho_m
+        mask = held_by_colour(frame.rgb, moved, _dilate(frame.arm, p.arm_dilation_px), colours, p.held_reach_px, p.colour_min_log_odds)
+        return mask if mask.sum() >= p.min_mask_px else None
+
     def _rest_mask(self, video: VideoSource, frame: Frame, place: ObjectModel | None) -> np.ndarray | None:
         """The mask of a resting place (world points) in ``frame``; None when there is none or it is empty."""
         if place is None or not len(place):
@@ -802,6 +828,8 @@ class GeometricTracker:
                     if gone:
                         poses[t] = np.nan
                     mask = self._with_candidate(frame, mask)
+                    if mask is None and colours is not None:
+                        mask = self._held(frame, colours)
                     if mask is None:
                         # neither pose nor candidate: the detected span can start before the lift and end after
                         # the put-down, so the object may still (already) rest in its place; the place's mask is

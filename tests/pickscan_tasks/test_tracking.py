@@ -15,6 +15,7 @@ from pickscan_tasks.tracking import (
     TrackSeed,
     _responsible,
     grow_by_colour,
+    held_by_colour,
     icp_to_segment,
     image_normals,
     largest_cluster,
@@ -123,6 +124,21 @@ def test_grow_by_colour_takes_the_outline_back_and_nothing_apart():
     filled[5, 5] = True
     assert (grow_by_colour(inner, rgb, none, colours, ring_px=0, min_log_odds=0.5) == filled).all()  # no growth, holes filled
     assert learn_object_colours(rgb, none, none, (2, 4), bins=32) is None  # no object sample
+
+
+def test_held_by_colour_is_the_moved_object_coloured_piece_at_the_hand():
+    rgb, truth = _colour_case()
+    none = np.zeros_like(truth)
+    colours = learn_object_colours(rgb, truth, none, (2, 4), bins=32)
+    arm = np.zeros_like(truth)
+    arm[3:9, 10:12] = True  # a hand 2 px right of the square
+    moved = np.ones_like(truth)
+    held = held_by_colour(rgb, moved, arm, colours, reach_px=2, min_log_odds=0.5)
+    assert (held == truth).all()  # the blob at rows 11..12 touches no hand
+    still = moved.copy()
+    still[3:9, 3:6] = False  # the left half is where the initial scene saw it
+    assert (held_by_colour(rgb, still, arm, colours, reach_px=2, min_log_odds=0.5) == (truth & still)).all()
+    assert not held_by_colour(rgb, moved, none, colours, reach_px=2, min_log_odds=0.5).any()  # no hand, nothing held
 
 
 def test_responsible_interaction_is_the_first_not_yet_ended():
