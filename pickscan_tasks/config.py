@@ -344,17 +344,18 @@ class TrackingParams(Section):
     centre_frames: int = Field(5, ge=1)
     """Frames of candidate points that locate the object at its interaction's start (and end)."""
 
-    place_window_s: float = Field(15.0, gt=0)
+    place_window_s: float = Field(60.0, gt=0)
     """Seconds before the interaction (and after it) whose points near the object show where it rests. Long
     enough to hold the views of the whole rest (the camera circles the table; twice s0: the mug's resting
-    IoU 0.45 -> 0.70 from 2 s to 15 s, the sides seen only early on were missing)."""
+    IoU 0.45 -> 0.70 from 2 s to 15 s, the sides seen only early on were missing; 15 -> 60 s at 3 frames/s:
+    visible IoU mug 0.60 -> 0.62, brick 0.66 -> 0.70, at less CPU than 15 s at 10 frames/s)."""
 
     place_guard_s: float = Field(0.3, ge=0)
     """Those windows stop this long before the interaction starts (and begin this long after it ends): the
     detected span can start late and end early by a few frames."""
 
-    place_fps: float = Field(10.0, gt=0)
-    """Frames per second sampled in those windows."""
+    place_fps: float = Field(3.0, gt=0)
+    """Frames per second sampled in those windows (the camera moves slowly: neighbouring frames repeat the views)."""
 
     place_margin_m: float = Field(0.03, ge=0)
     """A resting place holds points within the model's radius plus this of the object's centre."""

@@ -828,8 +828,9 @@ class GeometricTracker:
                     if gone:
                         poses[t] = np.nan
                     mask = self._with_candidate(frame, mask)
-                    if mask is None and colours is not None:
-                        mask = self._held(frame, colours)
+                    held = self._held(frame, colours) if colours is not None else None
+                    if held is not None:
+                        mask = held if mask is None else mask | held
                     if mask is None:
                         # neither pose nor candidate: the detected span can start before the lift and end after
                         # the put-down, so the object may still (already) rest in its place; the place's mask is

@@ -243,21 +243,21 @@ def test_a_detected_span_starting_before_the_lift_keeps_the_resting_mask():
 
 
 class _PeekingScene(_Scene):
-    """The camera looks 0.27 m to the side from frame 5 until the interaction: the object is half out of the
+    """The camera looks 0.27 m to the side from frame 8 until the interaction: the object is half out of the
     image in the seconds before the hand takes it, in full view before that."""
 
     def __init__(self) -> None:
         super().__init__()
-        self.cameras[5:START, 0, 3] += 0.27
+        self.cameras[8:START, 0, 3] += 0.27
 
 
 def test_the_resting_place_is_learnt_from_the_whole_rest_not_only_the_last_seconds():
     scene = _PeekingScene()
     seed = TrackSeed(id=0, start=START, end=END, best_frame=BEST)
     _, iou = _track(scene, seed, TrackingParams())
-    assert iou[:5].min() >= 0.9  # measured 1.00
+    assert iou[:8].min() >= 0.9  # measured 1.00
     _, iou_short = _track(scene, seed, TrackingParams(place_window_s=1.0, colour_ring_px=0))
-    assert iou_short[:5].max() < 0.7  # the part seen in the last second only (measured 0.42 without colour)
+    assert iou_short[:8].max() < 0.7  # the part seen in the last second only (measured 0.42 without colour)
 
 
 class _FlickeringNeighbourScene(_Scene):
