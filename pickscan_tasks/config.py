@@ -421,10 +421,11 @@ class TrackingParams(Section):
     colour_surround_px: int = Field(12, ge=2)
     """...and end this far out (the table, the wall and the neighbours an object is seen against)."""
 
-    colour_ring_px: int = Field(4, ge=0)
+    colour_ring_px: int = Field(12, ge=0)
     """Each frame's mask grows by at most this many pixels into object-coloured pixels: its outline, the
-    parts near the table and the pixels without depth (twice s0: the brick's dark faces lose their depth;
-    the mask tracked on depth alone missed them; 0 turns the growth off)."""
+    parts near the table and the pixels without depth (0 turns the growth off). Twice s0: the brick's dark
+    faces lose most of their depth; brick visible IoU 0.70 / 0.77 / 0.80 at 4 / 8 / 12 px, the mug's
+    0.620 / 0.624 / 0.624, no wrong-object frame (the mug and the brick are both dark red)."""
 
     colour_min_log_odds: float = Field(0.5)
     """A pixel joins when its colour's log-odds, object vs surroundings, exceed this (twice s0: the visible
