@@ -840,7 +840,9 @@ class GeometricTracker:
                     mask = self._rest_mask(video, frame, before if t < seed.start else after)
                 if mask is not None:
                     if colours is not None:
-                        mask = grow_by_colour(mask, frame.rgb, _dilate(frame.arm, p.arm_dilation_px), colours, p.colour_ring_px, p.colour_min_log_odds)
+                        # up to the arm itself: the depth steps keep a dilated margin from it, colour can tell
+                        # the object's pixels in that margin from the hand's
+                        mask = grow_by_colour(mask, frame.rgb, frame.arm, colours, p.colour_ring_px, p.colour_min_log_odds)
                     out[t - a] = mask
                     masked += 1
             write_masks(a, out)

@@ -307,6 +307,39 @@ def test_the_outline_without_depth_is_taken_back_by_colour():
     assert depth_only[resting].max() < 0.9  # the outline missed
 
 
+class _HandBesideScene(_Scene):
+    """Before the interaction a hand (skin-coloured, 10 cm in front of the object) stands right of the
+    object, touching its silhouette."""
+
+    def hand(self, t: int) -> np.ndarray:
+        obj = self.truth(t)
+        if t >= START or not obj.any():
+            return np.zeros_like(obj)
+        right = np.flatnonzero(obj.any(axis=0)).max()
+        hand = np.zeros_like(obj)
+        hand[obj.any(axis=1), right + 1 : right + 6] = True
+        return hand
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        hand = self.hand(t)
+        f.depth[hand] = OBJECT_Z - 0.1
+        f.rgb[hand] = (224, 172, 140)
+        f.arm[hand] = True
+        return f
+
+
+def test_the_mask_reaches_the_hand_it_touches():
+    # the depth mask keeps a margin from the (dilated) arm; colour takes the object's pixels back up to the arm
+    scene = _HandBesideScene()
+    seed = TrackSeed(id=0, start=START, end=END, best_frame=BEST)
+    touched = [t for t in range(START) if scene.hand(t).any()]
+    _, iou = _track(scene, seed, TrackingParams(place_window_s=1.0))
+    assert iou[touched].min() >= 0.95  # measured 1.00
+    _, depth_only = _track(scene, seed, TrackingParams(place_window_s=1.0, colour_ring_px=0))
+    assert depth_only[touched].max() < 0.95
+
+
 def test_a_duplicates_poses_are_reexpressed_in_the_survivors_object_frame():
     from pickscan_tasks.tracking import _reframed
 
