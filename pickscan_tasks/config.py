@@ -436,6 +436,12 @@ class TrackingParams(Section):
     initial scene in pieces that come this close to the arm (the object in the hand; twice s0: 0.42 mean
     IoU on the mug's frames that were empty)."""
 
+    held_margin_s: float = Field(1.0, ge=0)
+    """Within this many seconds outside the detected interaction, a frame whose resting place is seen
+    through takes the held pieces too: the detected span can start late and end early (twice s0: the mug's
+    started 26 frames late). Further away a hand holding another object of the same colour would be taken
+    (twice s0: the brick and the mug are both dark red)."""
+
     nms_stride: int = Field(10, ge=1)
     """Containment is measured on every this-many-th frame (reference: 10)."""
 

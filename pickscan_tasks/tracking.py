@@ -780,11 +780,12 @@ class GeometricTracker:
         mask = held_by_colour(frame.rgb, moved, _dilate(frame.arm, p.arm_dilation_px), colours, p.held_reach_px, p.colour_min_log_odds)
         return mask if mask.sum() >= p.min_mask_px else None
 
-    def _rest_mask(self, video: VideoSource, frame: Frame, place: ObjectModel | None) -> np.ndarray | None:
-        """The mask of a resting place (world points) in ``frame``; None when there is none or it is empty."""
+    def _rest_mask(self, video: VideoSource, frame: Frame, place: ObjectModel | None) -> tuple[np.ndarray | None, bool]:
+        """The mask of a resting place (world points) in ``frame`` (None when there is none or it is empty) and
+        whether the depth sees through the place (the object is not there)."""
         if place is None or not len(place):
-            return None
-        return self._mask(video, frame, place, np.eye(4))[0]
+            return None, False
+        return self._mask(video, frame, place, np.eye(4))
 
     def track(self, video: VideoSource, seed: TrackSeed, write_masks: Callable[[int, np.ndarray], None]) -> np.ndarray:
         started, cpu_started = time.perf_counter(), time.thread_time()
@@ -818,6 +819,7 @@ class GeometricTracker:
                 sampled = range(seed.end + guard, min(T, seed.end + guard + window), stride)
                 after = self._largest(self._place(video, sampled, c, radius, off_scene=True) for c in ends if c is not None)
         masked = 0
+        margin = p.held_margin_s * video.fps
         for a in range(0, T, video.chunk):
             z = min(T, a + video.chunk)
             out = np.zeros((z - a, video.h, video.w), bool)
@@ -835,9 +837,14 @@ class GeometricTracker:
                         # neither pose nor candidate: the detected span can start before the lift and end after
                         # the put-down, so the object may still (already) rest in its place; the place's mask is
                         # empty when the depth sees through it
-                        mask = self._rest_mask(video, frame, before if t < seed.best_frame else after)
+                        mask = self._rest_mask(video, frame, before if t < seed.best_frame else after)[0]
                 else:
-                    mask = self._rest_mask(video, frame, before if t < seed.start else after)
+                    mask, gone = self._rest_mask(video, frame, before if t < seed.start else after)
+                    if gone and colours is not None and min(abs(t - seed.start), abs(t - seed.end)) <= margin:
+                        # taken from its place just outside the detected span (which can start late and end
+                        # early): in the hand, if a hand holds something of its colour (further away the
+                        # hand may hold another object of that colour)
+                        mask = self._held(frame, colours)
                 if mask is not None:
                     if colours is not None:
                         # up to the arm itself: the depth steps keep a dilated margin from it, colour can tell

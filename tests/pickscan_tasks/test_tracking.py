@@ -340,6 +340,48 @@ def test_the_mask_reaches_the_hand_it_touches():
     assert depth_only[touched].max() < 0.95
 
 
+class _PushedScene(_Scene):
+    """The hand, standing right of the object, pushes it 6 cm away from the camera during the interaction."""
+
+    def depth_of_object(self, t: int) -> float:
+        return OBJECT_Z + 0.06 * float(np.clip((t - START) / (END - START), 0.0, 1.0))
+
+    def truth(self, t: int) -> np.ndarray:
+        z = self.depth_of_object(t)
+        u, v = np.meshgrid(np.arange(W), np.arange(H))
+        x = (u - K[0, 2]) / K[0, 0] * z + self.cameras[t][0, 3]
+        y = (v - K[1, 2]) / K[1, 1] * z
+        return (np.abs(x) <= SQUARE) & (np.abs(y) <= SQUARE)
+
+    def hand(self, t: int) -> np.ndarray:
+        obj = self.truth(t)
+        hand = np.zeros_like(obj)
+        if START <= t <= END:
+            right = np.flatnonzero(obj.any(axis=0)).max()
+            hand[obj.any(axis=1), right + 1 : right + 6] = True
+        return hand
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        obj, hand = self.truth(t), self.hand(t)
+        f.depth[obj] = self.depth_of_object(t)
+        f.depth[hand] = OBJECT_Z - 0.1
+        f.rgb[hand] = (224, 172, 140)
+        f.arm[hand] = True
+        return f
+
+
+def test_a_detected_span_starting_late_keeps_the_object_in_the_hand():
+    # discovery opened the interaction 6 frames after the push began; from 1 cm back the place is seen through
+    scene = _PushedScene()
+    seed = TrackSeed(id=0, start=START + 6, end=END, best_frame=BEST)
+    late = [START + 3, START + 4, START + 5]
+    _, iou = _track(scene, seed, TrackingParams(place_window_s=1.0))
+    assert iou[late].min() >= 0.9  # measured 1.00
+    _, no_margin = _track(scene, seed, TrackingParams(place_window_s=1.0, held_margin_s=0.0))
+    assert no_margin[late].max() < 0.5  # empty: the place is seen through
+
+
 def test_a_duplicates_poses_are_reexpressed_in_the_survivors_object_frame():
     from pickscan_tasks.tracking import _reframed
 
