@@ -318,12 +318,13 @@ def largest_cluster(points: np.ndarray, link_m: float) -> np.ndarray:
 
 def learn_object_colours(rgb: np.ndarray, mask: np.ndarray, excluded: np.ndarray, ring_px: tuple[int, int], bins: int) -> ColourModel | None:
     """Colour model of an object against its surroundings in one frame: the mask (eroded by a pixel, the
-    mixed outline stays out) against the ring ``ring_px[0] .. ring_px[1]`` pixels around it.
+    mixed outline stays out) against the ring ``ring_px[0] .. ring_px[1]`` pixels around it. The hand is part
+    of the surroundings (its shaded fingers, which the arm mask can miss, must not read as the object).
 
     Args:
         rgb: (h,w,3) uint8.
         mask: (h,w) bool the object.
-        excluded: (h,w) bool pixels in neither sample (the arm).
+        excluded: (h,w) bool pixels that are not the object's sample (the arm over the mask).
         ring_px: inner and outer distance of the surroundings' ring, pixels (square kernels).
         bins: chroma levels of :class:`~pickscan_tasks.arm.ColourModel`.
 
@@ -331,7 +332,7 @@ def learn_object_colours(rgb: np.ndarray, mask: np.ndarray, excluded: np.ndarray
         The model (log-odds object vs surroundings), None when either sample is empty.
     """
     inside = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~excluded
-    ring = _dilate(mask, ring_px[1]) & ~_dilate(mask, ring_px[0]) & ~excluded
+    ring = (_dilate(mask, ring_px[1]) & ~_dilate(mask, ring_px[0])) | (excluded & _dilate(mask, ring_px[1]))
     if not inside.any() or not ring.any():
         return None
     return ColourModel.learn(rgb[inside], rgb[ring], bins)

@@ -126,6 +126,22 @@ def test_grow_by_colour_takes_the_outline_back_and_nothing_apart():
     assert learn_object_colours(rgb, none, none, (2, 4), bins=32) is None  # no object sample
 
 
+def test_the_hand_is_among_the_surroundings_of_the_colour_model():
+    # a shaded finger has a colour the object shows too (a dark stripe); where the arm mask misses it, it
+    # must not join the object
+    shade = (150, 100, 80)
+    rgb, truth = _colour_case()
+    rgb[3:9, 5] = shade  # the object's dark stripe: 6 of its 36 pixels
+    arm = np.zeros_like(truth)
+    arm[2:10, 10:13] = True
+    rgb[arm] = shade
+    colours = learn_object_colours(rgb, truth, arm, (2, 4), bins=32)
+    frame = rgb.copy()
+    frame[3:9, 9] = shade  # a finger against the object's right side that the arm mask missed
+    grown = grow_by_colour(truth, frame, np.zeros_like(truth), colours, ring_px=2, min_log_odds=0.5)
+    assert (grown == truth).all()
+
+
 def test_held_by_colour_is_the_moved_object_coloured_piece_at_the_hand():
     rgb, truth = _colour_case()
     none = np.zeros_like(truth)
