@@ -427,14 +427,21 @@ class TrackingParams(Section):
     faces lose most of their depth; brick visible IoU 0.70 / 0.77 / 0.80 at 4 / 8 / 12 px, the mug's
     0.620 / 0.624 / 0.624, no wrong-object frame (the mug and the brick are both dark red)."""
 
-    colour_min_log_odds: float = Field(0.5)
-    """A pixel joins when its colour's log-odds, object vs surroundings, exceed this (twice s0: the visible
-    IoU of the mug 0.46 -> 0.55 and of the brick 0.42 -> 0.66 with 0.5 on masks tracked from depth)."""
+    colour_min_log_odds: float = Field(0.0)
+    """A pixel joins when its colour's log-odds, object vs surroundings, exceed this: more likely the object's
+    (twice s0: the visible IoU of the mug 0.46 -> 0.55 and of the brick 0.42 -> 0.66 with 0.5 on masks
+    tracked from depth; with everything else in place, the mug's (both handlings) interaction IoU 0.833 /
+    0.859 / 0.860 at 0.5 / 0.25 / 0.0, the brick's 0.836 at each)."""
 
     held_reach_px: int = Field(3, ge=0)
     """In an interaction frame without pose and candidate the mask is the object-coloured pixels off the
     initial scene in pieces that come this close to the arm (the object in the hand; twice s0: 0.42 mean
     IoU on the mug's frames that were empty)."""
+
+    hand_band: float = Field(0.5, gt=0, le=1)
+    """Held pieces touch the hand: the arm's rows in the top this-fraction of its vertical extent (the arm
+    enters from the image's bottom edge, as for the candidates' fingertips; twice s0: the forearm passed
+    next to the resting brick, whose colour is close to the mug's)."""
 
     held_margin_s: float = Field(1.0, ge=0)
     """Within this many seconds outside the detected interaction, a frame whose resting place is seen

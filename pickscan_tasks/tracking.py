@@ -44,6 +44,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from pickscan_tasks.arm import ColourModel
+from pickscan_tasks.candidates import fingertip_mask
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
@@ -370,7 +371,7 @@ def grow_by_colour(mask: np.ndarray, rgb: np.ndarray, excluded: np.ndarray, colo
     return out
 
 
-def held_by_colour(rgb: np.ndarray, moved: np.ndarray, arm: np.ndarray, colours: ColourModel, reach_px: int, min_log_odds: float) -> np.ndarray:
+def held_by_colour(rgb: np.ndarray, moved: np.ndarray, arm: np.ndarray, hand: np.ndarray, colours: ColourModel, reach_px: int, min_log_odds: float) -> np.ndarray:
     """The object-coloured pieces off the initial scene that touch the hand: what a hand holds when neither
     the tracked pose nor the candidate shows it.
 
@@ -378,19 +379,21 @@ def held_by_colour(rgb: np.ndarray, moved: np.ndarray, arm: np.ndarray, colours:
         rgb: (h,w,3) uint8.
         moved: (h,w) bool pixels off the initial scene (distance to it >= rho).
         arm: (h,w) bool the (dilated) arm; never part of the result.
+        hand: (h,w) bool the part of the arm a held piece must touch (not the forearm beside an object
+            resting on the table).
         colours: object-vs-surroundings model (:func:`learn_object_colours`).
         reach_px: a piece belongs to the hand when it comes this close to the arm, pixels (square kernel).
         min_log_odds: colour evidence a pixel needs.
 
     Returns:
         (h,w) bool: the 8-connected pieces of object-coloured, moved, non-arm pixels within ``reach_px`` of
-        the arm.
+        the hand.
     """
     sel = moved & ~arm
     if sel.any():
         sel[sel] = colours.score(rgb[sel]) > min_log_odds
     labels, _ = ndimage.label(sel, structure=np.ones((3, 3), bool))
-    touching = np.unique(labels[_dilate(arm, reach_px) & sel])
+    touching = np.unique(labels[_dilate(hand, reach_px) & sel])
     return np.isin(labels, touching[touching > 0])
 
 
@@ -778,7 +781,8 @@ class GeometricTracker:
         p = self.params
         with np.errstate(invalid="ignore"):
             moved = np.asarray(frame.distance, np.float32) >= self.rho_m
-        mask = held_by_colour(frame.rgb, moved, _dilate(frame.arm, p.arm_dilation_px), colours, p.held_reach_px, p.colour_min_log_odds)
+        arm = _dilate(frame.arm, p.arm_dilation_px)
+        mask = held_by_colour(frame.rgb, moved, arm, fingertip_mask(arm, p.hand_band), colours, p.held_reach_px, p.colour_min_log_odds)
         return mask if mask.sum() >= p.min_mask_px else None
 
     def _rest_mask(self, video: VideoSource, frame: Frame, place: ObjectModel | None) -> tuple[np.ndarray | None, bool]:

@@ -149,12 +149,18 @@ def test_held_by_colour_is_the_moved_object_coloured_piece_at_the_hand():
     arm = np.zeros_like(truth)
     arm[3:9, 10:12] = True  # a hand 2 px right of the square
     moved = np.ones_like(truth)
-    held = held_by_colour(rgb, moved, arm, colours, reach_px=2, min_log_odds=0.5)
+    held = held_by_colour(rgb, moved, arm, arm, colours, reach_px=2, min_log_odds=0.5)
     assert (held == truth).all()  # the blob at rows 11..12 touches no hand
     still = moved.copy()
     still[3:9, 3:6] = False  # the left half is where the initial scene saw it
-    assert (held_by_colour(rgb, still, arm, colours, reach_px=2, min_log_odds=0.5) == (truth & still)).all()
-    assert not held_by_colour(rgb, moved, none, colours, reach_px=2, min_log_odds=0.5).any()  # no hand, nothing held
+    assert (held_by_colour(rgb, still, arm, arm, colours, reach_px=2, min_log_odds=0.5) == (truth & still)).all()
+    assert not held_by_colour(rgb, moved, none, none, colours, reach_px=2, min_log_odds=0.5).any()  # no hand, nothing held
+    hand = arm.copy()
+    hand[6:] = False  # the arm from row 6 down is forearm: the hand above still touches the square
+    assert (held_by_colour(rgb, moved, arm, hand, colours, reach_px=2, min_log_odds=0.5) == truth).all()
+    hand[:] = False
+    hand[0:2, 10:12] = True  # the hand above the square's rows: the square touches only the forearm
+    assert not held_by_colour(rgb, moved, arm, hand, colours, reach_px=1, min_log_odds=0.5).any()
 
 
 def test_responsible_interaction_is_the_first_not_yet_ended():
