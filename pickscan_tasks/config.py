@@ -357,15 +357,18 @@ class TrackingParams(Section):
     centre_frames: int = Field(5, ge=1)
     """Frames of candidate points that locate the object at its interaction's start (and end)."""
 
-    place_window_s: float = Field(2.0, gt=0)
-    """Seconds before the interaction (and after it) whose points near the object show where it rests."""
+    place_window_s: float = Field(60.0, gt=0)
+    """Seconds before the interaction (and after it) whose points near the object show where it rests. Long
+    enough to hold the views of the whole rest (the camera circles the table; twice s0: the mug's resting
+    IoU 0.45 -> 0.70 from 2 s to 15 s, the sides seen only early on were missing; 15 -> 60 s at 3 frames/s:
+    visible IoU mug 0.60 -> 0.62, brick 0.66 -> 0.70, at less CPU than 15 s at 10 frames/s)."""
 
     place_guard_s: float = Field(0.3, ge=0)
     """Those windows stop this long before the interaction starts (and begin this long after it ends): the
     detected span can start late and end early by a few frames."""
 
-    place_fps: float = Field(10.0, gt=0)
-    """Frames per second sampled in those windows."""
+    place_fps: float = Field(3.0, gt=0)
+    """Frames per second sampled in those windows (the camera moves slowly: neighbouring frames repeat the views)."""
 
     place_margin_m: float = Field(0.03, ge=0)
     """A resting place holds points within the model's radius plus this of the object's centre."""
@@ -376,15 +379,21 @@ class TrackingParams(Section):
     place_min_views: int = Field(3, ge=1)
     """A resting place's voxel must be seen in this many sampled frames (the moving hand is not)."""
 
+    place_link_m: float = Field(0.015, gt=0)
+    """A resting place keeps only its largest piece of points linked by neighbours closer than this (2.5
+    place voxels; twice s0: the top of the brick next to the mug, seen through where the camera pose is off,
+    fell in the mug's place)."""
+
     vanish_margin_m: float = Field(0.02, gt=0)
     """During the interaction the depth must lie this far behind a point of the place before for it to be seen through."""
 
     vanish_min_frames: int = Field(2, ge=1)
     """A point of the place before is the object's when this many sampled interaction frames see through it."""
 
-    vanish_fraction: float = Field(0.2, ge=0, le=1)
-    """...and in at least this fraction of the frames that see through or onto it (a slowly lifted object
-    still covers part of its old place for a while)."""
+    vanish_fraction: float = Field(0.5, ge=0, le=1)
+    """...and in at least this fraction of the frames that see through or onto it from the first frame that
+    sees through it on (a point of the table is seen through now and then, an empty place stays empty; twice
+    s0: the neighbouring brick's points fell in the mug's place at 0.2 of all frames)."""
 
     place_match_m: float = Field(0.015, gt=0)
     """The tracked pose at the interaction's start (end) holds before (after) it when the resting place's
@@ -414,6 +423,44 @@ class TrackingParams(Section):
 
     min_mask_px: int = Field(15, ge=1)
     """Masks with fewer surface pixels are empty (a sliver at the image border or behind the hand)."""
+
+    colour_bins: int = Field(32, ge=4, le=64)
+    """Chroma levels of the object's colour model (as the arm's, ``arm.color_bins``)."""
+
+    colour_gap_px: int = Field(3, ge=1)
+    """The colour model's surroundings start this many pixels outside the best frame's mask (the mixed
+    outline belongs to neither side)..."""
+
+    colour_surround_px: int = Field(12, ge=2)
+    """...and end this far out (the table, the wall and the neighbours an object is seen against)."""
+
+    colour_ring_px: int = Field(12, ge=0)
+    """Each frame's mask grows by at most this many pixels into object-coloured pixels: its outline, the
+    parts near the table and the pixels without depth (0 turns the growth off). Twice s0: the brick's dark
+    faces lose most of their depth; brick visible IoU 0.70 / 0.77 / 0.80 at 4 / 8 / 12 px, the mug's
+    0.620 / 0.624 / 0.624, no wrong-object frame (the mug and the brick are both dark red)."""
+
+    colour_min_log_odds: float = Field(0.0)
+    """A pixel joins when its colour's log-odds, object vs surroundings, exceed this: more likely the object's
+    (twice s0: the visible IoU of the mug 0.46 -> 0.55 and of the brick 0.42 -> 0.66 with 0.5 on masks
+    tracked from depth; with everything else in place, the mug's (both handlings) interaction IoU 0.833 /
+    0.859 / 0.860 at 0.5 / 0.25 / 0.0, the brick's 0.836 at each)."""
+
+    held_reach_px: int = Field(3, ge=0)
+    """In an interaction frame without pose and candidate the mask is the object-coloured pixels off the
+    initial scene in pieces that come this close to the arm (the object in the hand; twice s0: 0.42 mean
+    IoU on the mug's frames that were empty)."""
+
+    hand_band: float = Field(0.5, gt=0, le=1)
+    """Held pieces touch the hand: the arm's rows in the top this-fraction of its vertical extent (the arm
+    enters from the image's bottom edge, as for the candidates' fingertips; twice s0: the forearm passed
+    next to the resting brick, whose colour is close to the mug's)."""
+
+    held_margin_s: float = Field(1.0, ge=0)
+    """Within this many seconds outside the detected interaction, a frame whose resting place is seen
+    through takes the held pieces too: the detected span can start late and end early (twice s0: the mug's
+    started 26 frames late). Further away a hand holding another object of the same colour would be taken
+    (twice s0: the brick and the mug are both dark red)."""
 
     nms_stride: int = Field(10, ge=1)
     """Containment is measured on every this-many-th frame (reference: 10)."""

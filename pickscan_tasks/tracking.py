@@ -18,6 +18,9 @@ The object is rigid, the camera poses are known and the object only moves while 
   silhouette and is not arm. Pixels where the depth lies behind the rendered surface are evidence that the
   object is not there; when they outweigh the surface pixels the mask is empty (the object was taken away,
   or the pose is lost), as it is when the silhouette leaves the image. A hand in front gives a partial mask.
+* **boundary**: depth alone misses the outline (mixed depth at the silhouette), the parts close to the table
+  and pixels without depth (dark or shiny surfaces); a colour model of the object against its surroundings,
+  learnt at the best frame, adds the object-coloured pixels next to each mask.
 
 Pure functions and small classes on numpy arrays; the store is read through :class:`VideoSource`.
 Conventions: metres; OpenCV camera axes; poses are 4x4, camera-to-world for the camera and
@@ -36,9 +39,13 @@ import cv2
 import numpy as np
 from prefect import task
 from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from pickscan_tasks.arm import ColourModel
+from pickscan_tasks.candidates import fingertip_mask
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
@@ -76,17 +83,18 @@ class TrackSeed:
 @dataclass
 class Frame:
     """One frame's inputs: (h,w) float32 depth (NaN = none), (h,w) bool arm and candidate masks, (h,w) float16
-    distance to the initial cloud (metres, NaN = no point), (4,4) camera-to-world."""
+    distance to the initial cloud (metres, NaN = no point), (4,4) camera-to-world, (h,w,3) uint8 RGB."""
 
     depth: np.ndarray
     arm: np.ndarray
     candidate: np.ndarray
     distance: np.ndarray
     camera: np.ndarray
+    rgb: np.ndarray
 
 
 class VideoSource:
-    """Frame access to a scan store's depth, arm and candidate masks, distances to the initial cloud and
+    """Frame access to a scan store's depth, RGB, arm and candidate masks, distances to the initial cloud and
     refined camera poses, one cached chunk per array (tracking walks frames in order, forwards or backwards)."""
 
     def __init__(self, store: ScanStore) -> None:
@@ -96,7 +104,7 @@ class VideoSource:
         self.chunk = store.chunk_frames
         self.cameras = np.asarray(store.root["poses"]["refined"][...])
         self.fps = store.fps
-        self._arrays = {"depth": store.input["depth"], "arm": store.root["arm"]["mask"], "candidate": store.root["candidates"]["mask"], "distance": store.root["moving"]["distance"]}
+        self._arrays = {"depth": store.input["depth"], "rgb": store.input["rgb"], "arm": store.root["arm"]["mask"], "candidate": store.root["candidates"]["mask"], "distance": store.root["moving"]["distance"]}
         self._cache: dict[str, tuple[int, np.ndarray]] = {}
 
     def _get(self, name: str, t: int) -> np.ndarray:
@@ -108,7 +116,7 @@ class VideoSource:
         return hit[1][t - c * self.chunk]
 
     def frame(self, t: int) -> Frame:
-        return Frame(self._get("depth", t), self._get("arm", t), self._get("candidate", t), self._get("distance", t), self.cameras[t])
+        return Frame(self._get("depth", t), self._get("arm", t), self._get("candidate", t), self._get("distance", t), self.cameras[t], self._get("rgb", t))
 
 
 class MaskTracker(Protocol):
@@ -296,6 +304,101 @@ def icp_to_segment(
         if np.linalg.norm(step[:3]) < 1e-4 and np.linalg.norm(step[3:]) < 1e-4:
             break
     return IcpResult(pose=T, inliers=inliers, visible=len(model))
+
+
+def largest_cluster(points: np.ndarray, link_m: float) -> np.ndarray:
+    """Indices of the largest group of (N,3) points joined by chains of neighbours closer than ``link_m``
+    (metres); empty for no points."""
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, np.int64)
+    pairs = cKDTree(points).query_pairs(link_m, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    return np.flatnonzero(labels == np.bincount(labels).argmax())
+
+
+# ---------------------------------------------------------------------------------------------- colour
+
+
+def learn_object_colours(rgb: np.ndarray, mask: np.ndarray, excluded: np.ndarray, ring_px: tuple[int, int], bins: int) -> ColourModel | None:
+    """Colour model of an object against its surroundings in one frame: the mask (eroded by a pixel, the
+    mixed outline stays out) against the ring ``ring_px[0] .. ring_px[1]`` pixels around it. The hand is part
+    of the surroundings (its shaded fingers, which the arm mask can miss, must not read as the object).
+
+    Args:
+        rgb: (h,w,3) uint8.
+        mask: (h,w) bool the object.
+        excluded: (h,w) bool pixels that are not the object's sample (the arm over the mask).
+        ring_px: inner and outer distance of the surroundings' ring, pixels (square kernels).
+        bins: chroma levels of :class:`~pickscan_tasks.arm.ColourModel`.
+
+    Returns:
+        The model (log-odds object vs surroundings), None when either sample is empty.
+    """
+    inside = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~excluded
+    ring = (_dilate(mask, ring_px[1]) & ~_dilate(mask, ring_px[0])) | (excluded & _dilate(mask, ring_px[1]))
+    if not inside.any() or not ring.any():
+        return None
+    return ColourModel.learn(rgb[inside], rgb[ring], bins)
+
+
+def grow_by_colour(mask: np.ndarray, rgb: np.ndarray, excluded: np.ndarray, colours: ColourModel, ring_px: int, min_log_odds: float) -> np.ndarray:
+    """The mask grown into the object-coloured pixels around it: pixels within ``ring_px`` of it whose colour
+    log-odds exceed ``min_log_odds`` join when they connect to it (8-connected); the mask's holes are filled.
+
+    Args:
+        mask: (h,w) bool.
+        rgb: (h,w,3) uint8.
+        excluded: (h,w) bool pixels that never join (the arm).
+        colours: object-vs-surroundings model (:func:`learn_object_colours`).
+        ring_px: how far the mask may grow, pixels (square kernel).
+        min_log_odds: colour evidence needed to join.
+
+    Returns:
+        (h,w) bool, a superset of ``mask`` minus ``excluded``.
+    """
+    box = _bbox(mask, ring_px + 1)
+    if box is None:
+        return mask
+    m = mask[box]
+    out = mask.copy()
+    join = _dilate(m, ring_px) & ~m & ~excluded[box]
+    if join.any():
+        join[join] = colours.score(rgb[box][join]) > min_log_odds
+    labels, _ = ndimage.label(m | join, structure=np.ones((3, 3), bool))
+    touched = np.unique(labels[m])
+    grown = np.isin(labels, touched[touched > 0])
+    # holes of the mask before it grew (pixels without depth inside the object): holes closed by the growth
+    # can be a neighbour whose outline the ring traced
+    out[box] = grown | (ndimage.binary_fill_holes(m) & ~excluded[box])
+    return out
+
+
+def held_by_colour(rgb: np.ndarray, moved: np.ndarray, arm: np.ndarray, hand: np.ndarray, colours: ColourModel, reach_px: int, min_log_odds: float) -> np.ndarray:
+    """The object-coloured pieces off the initial scene that touch the hand: what a hand holds when neither
+    the tracked pose nor the candidate shows it.
+
+    Args:
+        rgb: (h,w,3) uint8.
+        moved: (h,w) bool pixels off the initial scene (distance to it >= rho).
+        arm: (h,w) bool the (dilated) arm; never part of the result.
+        hand: (h,w) bool the part of the arm a held piece must touch (not the forearm beside an object
+            resting on the table).
+        colours: object-vs-surroundings model (:func:`learn_object_colours`).
+        reach_px: a piece belongs to the hand when it comes this close to the arm, pixels (square kernel).
+        min_log_odds: colour evidence a pixel needs.
+
+    Returns:
+        (h,w) bool: the 8-connected pieces of object-coloured, moved, non-arm pixels within ``reach_px`` of
+        the hand.
+    """
+    sel = moved & ~arm
+    if sel.any():
+        sel[sel] = colours.score(rgb[sel]) > min_log_odds
+    labels, _ = ndimage.label(sel, structure=np.ones((3, 3), bool))
+    touching = np.unique(labels[_dilate(hand, reach_px) & sel])
+    return np.isin(labels, touching[touching > 0])
 
 
 # ---------------------------------------------------------------------------------------------- the model
@@ -607,18 +710,29 @@ class GeometricTracker:
         place.rebuild()
         return place
 
-    @staticmethod
-    def _largest(places) -> ObjectModel | None:
-        """The place with the most points; None when there is none with any."""
-        best = max(places, key=len, default=None)
+    def _largest(self, places) -> ObjectModel | None:
+        """The largest piece (:func:`largest_cluster`) of each place, and of those the one with the most points;
+        None when there is none with any. A place is one piece: what else falls in its reach (a neighbour on
+        the table, stray points) lies apart from it."""
+        pieces = []
+        for place in places:
+            keep = largest_cluster(place.points, self.params.place_link_m)
+            piece = ObjectModel(place.voxel, 1)
+            piece.add(place.points[keep], place.normals[keep])
+            piece.rebuild()
+            pieces.append(piece)
+        best = max(pieces, key=len, default=None)
         return best if best is not None and len(best) else None
 
     def _vanished(self, video: VideoSource, place: ObjectModel, frames: range) -> ObjectModel:
-        """The points of ``place`` that ``frames`` see through (depth behind them) often enough: where the object
-        stood before the hand took it away (the table around it is seen on, never through)."""
+        """The points of ``place`` that ``frames`` (in time order) see through (depth behind them) often enough
+        once they were first seen through: where the object stood before the hand took it away. The place
+        stays empty once the object has left it, while the table around it is seen on, and through only now
+        and then (where the depth jumps at a grazing angle or the camera pose is off by a pixel); counting from
+        the first time a point is seen through lets an object that leaves its place late still vanish."""
         p = self.params
         through = np.zeros(len(place), np.int64)
-        on = np.zeros(len(place), np.int64)
+        on_after = np.zeros(len(place), np.int64)
         for t in frames:
             f = video.frame(t)
             w2c = invert_rigid(f.camera)
@@ -628,8 +742,8 @@ class GeometricTracker:
             d = f.depth[v, u].astype(np.float64)
             with np.errstate(invalid="ignore"):
                 through += ok & (d > cam[:, 2] + p.vanish_margin_m)
-                on += ok & (np.abs(d - cam[:, 2]) <= p.surface_tolerance_m)
-        keep = (through >= p.vanish_min_frames) & (through >= p.vanish_fraction * (through + on))
+                on_after += ok & (through > 0) & (np.abs(d - cam[:, 2]) <= p.surface_tolerance_m)
+        keep = (through >= p.vanish_min_frames) & (through >= p.vanish_fraction * (through + on_after))
         gone = ObjectModel(place.voxel, 1)
         gone.add(place.points[keep], place.normals[keep])
         gone.rebuild()
@@ -666,20 +780,39 @@ class GeometricTracker:
         out[view.box] = near | (no_depth & (np.isfinite(view.rendered) | filled))
         return out, False
 
+    def _held(self, frame: Frame, colours: ColourModel) -> np.ndarray | None:
+        """An interaction frame's mask from colour alone (:func:`held_by_colour`); None when it is too small."""
+        p = self.params
+        with np.errstate(invalid="ignore"):
+            moved = np.asarray(frame.distance, np.float32) >= self.rho_m
+        arm = _dilate(frame.arm, p.arm_dilation_px)
+        mask = held_by_colour(frame.rgb, moved, arm, fingertip_mask(arm, p.hand_band), colours, p.held_reach_px, p.colour_min_log_odds)
+        return mask if mask.sum() >= p.min_mask_px else None
+
+    def _rest_mask(self, video: VideoSource, frame: Frame, place: ObjectModel | None) -> tuple[np.ndarray | None, bool]:
+        """The mask of a resting place (world points) in ``frame`` (None when there is none or it is empty) and
+        whether the depth sees through the place (the object is not there)."""
+        if place is None or not len(place):
+            return None, False
+        return self._mask(video, frame, place, np.eye(4))
+
     def track(self, video: VideoSource, seed: TrackSeed, write_masks: Callable[[int, np.ndarray], None]) -> np.ndarray:
         started, cpu_started = time.perf_counter(), time.thread_time()
         p = self.params
         T = video.num_frames
         poses = np.full((T, 4, 4), np.nan)
-        identity = np.eye(4)
         model, origin = self._seed(video, seed)
+        best = video.frame(seed.best_frame)
+        colours = learn_object_colours(best.rgb, best.candidate, _dilate(best.arm, p.arm_dilation_px), (p.colour_gap_px, p.colour_surround_px), p.colour_bins)
         before = after = None
         if origin is not None and len(model):
             b = seed.best_frame
             poses[b] = _translation(origin)
+            # the places' reach comes from the seed: the grown model can hold hand points far from the object,
+            # and a reach that large takes in its neighbours on the table
+            radius = float(np.linalg.norm(model.points, axis=1).max()) + p.place_margin_m
             self._follow(video, model, range(b + 1, seed.end + 1), poses, poses[b])
             self._follow(video, model, range(b - 1, seed.start - 1, -1), poses, poses[b])
-            radius = float(np.linalg.norm(model.points, axis=1).max()) + p.place_margin_m
             window = max(1, int(round(p.place_window_s * video.fps)))
             guard = int(round(p.place_guard_s * video.fps))
             stride = max(1, int(round(video.fps / p.place_fps)))
@@ -695,6 +828,7 @@ class GeometricTracker:
                 sampled = range(seed.end + guard, min(T, seed.end + guard + window), stride)
                 after = self._largest(self._place(video, sampled, c, radius, off_scene=True) for c in ends if c is not None)
         masked = 0
+        margin = p.held_margin_s * video.fps
         for a in range(0, T, video.chunk):
             z = min(T, a + video.chunk)
             out = np.zeros((z - a, video.h, video.w), bool)
@@ -705,10 +839,26 @@ class GeometricTracker:
                     if gone:
                         poses[t] = np.nan
                     mask = self._with_candidate(frame, mask)
+                    held = self._held(frame, colours) if colours is not None else None
+                    if held is not None:
+                        mask = held if mask is None else mask | held
+                    if mask is None:
+                        # neither pose nor candidate: the detected span can start before the lift and end after
+                        # the put-down, so the object may still (already) rest in its place; the place's mask is
+                        # empty when the depth sees through it
+                        mask = self._rest_mask(video, frame, before if t < seed.best_frame else after)[0]
                 else:
-                    place = before if t < seed.start else after
-                    mask = self._mask(video, frame, place, identity)[0] if place is not None and len(place) else None
+                    mask, gone = self._rest_mask(video, frame, before if t < seed.start else after)
+                    if gone and colours is not None and min(abs(t - seed.start), abs(t - seed.end)) <= margin:
+                        # taken from its place just outside the detected span (which can start late and end
+                        # early): in the hand, if a hand holds something of its colour (further away the
+                        # hand may hold another object of that colour)
+                        mask = self._held(frame, colours)
                 if mask is not None:
+                    if colours is not None:
+                        # up to the arm itself: the depth steps keep a dilated margin from it, colour can tell
+                        # the object's pixels in that margin from the hand's
+                        mask = grow_by_colour(mask, frame.rgb, frame.arm, colours, p.colour_ring_px, p.colour_min_log_odds)
                     out[t - a] = mask
                     masked += 1
             write_masks(a, out)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.tracking import (
@@ -13,8 +14,12 @@ from pickscan_tasks.tracking import (
     ObjectModel,
     TrackSeed,
     _responsible,
+    grow_by_colour,
+    held_by_colour,
     icp_to_segment,
     image_normals,
+    largest_cluster,
+    learn_object_colours,
     render_depth,
 )
 
@@ -102,6 +107,80 @@ def test_seeds_of_discovery_and_of_the_oracle_point_at_their_masks():
         read_seeds(store, "candidates")
 
 
+def test_largest_cluster_follows_chains_of_neighbours():
+    chain = np.array([[0.0, 0, 0], [0.01, 0, 0], [0.02, 0, 0], [0.03, 0, 0]])  # 1 cm steps: one piece
+    apart = np.array([[0.10, 0, 0], [0.10, 0.01, 0]])  # 7 cm from the chain's end
+    assert largest_cluster(np.concatenate([apart, chain]), link_m=0.015).tolist() == [2, 3, 4, 5]
+    assert largest_cluster(chain, link_m=0.005).size == 1  # no links: one point is the largest piece
+    assert largest_cluster(np.zeros((0, 3)), link_m=0.015).size == 0
+
+
+def _colour_case() -> tuple[np.ndarray, np.ndarray]:
+    """A 14x14 image: a red 6x6 square (rows and columns 3..8) and a red 2x2 blob (rows 11..12, columns
+    11..12) on a beige ground; and the square's true mask."""
+    rgb = np.zeros((14, 14, 3), np.uint8)
+    rgb[:] = WALL_RGB
+    rgb[3:9, 3:9] = OBJECT_RGB
+    rgb[11:13, 11:13] = OBJECT_RGB
+    truth = np.zeros((14, 14), bool)
+    truth[3:9, 3:9] = True
+    return rgb, truth
+
+
+def test_grow_by_colour_takes_the_outline_back_and_nothing_apart():
+    rgb, truth = _colour_case()
+    none = np.zeros_like(truth)
+    colours = learn_object_colours(rgb, truth, none, (2, 4), bins=32)
+    inner = np.zeros_like(truth)
+    inner[4:8, 4:8] = True  # the depth missed the square's outline
+    inner[5, 5] = False  # and one pixel inside it
+    assert (grow_by_colour(inner, rgb, none, colours, ring_px=2, min_log_odds=0.5) == truth).all()  # the blob is 3 px away
+    excluded = np.zeros_like(truth)
+    excluded[3, 3:9] = True  # an arm over the top row
+    assert (grow_by_colour(inner, rgb, excluded, colours, ring_px=2, min_log_odds=0.5) == (truth & ~excluded)).all()
+    filled = inner.copy()
+    filled[5, 5] = True
+    assert (grow_by_colour(inner, rgb, none, colours, ring_px=0, min_log_odds=0.5) == filled).all()  # no growth, holes filled
+    assert learn_object_colours(rgb, none, none, (2, 4), bins=32) is None  # no object sample
+
+
+def test_the_hand_is_among_the_surroundings_of_the_colour_model():
+    # a shaded finger has a colour the object shows too (a dark stripe); where the arm mask misses it, it
+    # must not join the object
+    shade = (150, 100, 80)
+    rgb, truth = _colour_case()
+    rgb[3:9, 5] = shade  # the object's dark stripe: 6 of its 36 pixels
+    arm = np.zeros_like(truth)
+    arm[2:10, 10:13] = True
+    rgb[arm] = shade
+    colours = learn_object_colours(rgb, truth, arm, (2, 4), bins=32)
+    frame = rgb.copy()
+    frame[3:9, 9] = shade  # a finger against the object's right side that the arm mask missed
+    grown = grow_by_colour(truth, frame, np.zeros_like(truth), colours, ring_px=2, min_log_odds=0.5)
+    assert (grown == truth).all()
+
+
+def test_held_by_colour_is_the_moved_object_coloured_piece_at_the_hand():
+    rgb, truth = _colour_case()
+    none = np.zeros_like(truth)
+    colours = learn_object_colours(rgb, truth, none, (2, 4), bins=32)
+    arm = np.zeros_like(truth)
+    arm[3:9, 10:12] = True  # a hand 2 px right of the square
+    moved = np.ones_like(truth)
+    held = held_by_colour(rgb, moved, arm, arm, colours, reach_px=2, min_log_odds=0.5)
+    assert (held == truth).all()  # the blob at rows 11..12 touches no hand
+    still = moved.copy()
+    still[3:9, 3:6] = False  # the left half is where the initial scene saw it
+    assert (held_by_colour(rgb, still, arm, arm, colours, reach_px=2, min_log_odds=0.5) == (truth & still)).all()
+    assert not held_by_colour(rgb, moved, none, none, colours, reach_px=2, min_log_odds=0.5).any()  # no hand, nothing held
+    hand = arm.copy()
+    hand[6:] = False  # the arm from row 6 down is forearm: the hand above still touches the square
+    assert (held_by_colour(rgb, moved, arm, hand, colours, reach_px=2, min_log_odds=0.5) == truth).all()
+    hand[:] = False
+    hand[0:2, 10:12] = True  # the hand above the square's rows: the square touches only the forearm
+    assert not held_by_colour(rgb, moved, arm, hand, colours, reach_px=1, min_log_odds=0.5).any()
+
+
 def test_responsible_interaction_is_the_first_not_yet_ended():
     members = [{"id": 4, "start": 10, "end": 20}, {"id": 7, "start": 50, "end": 60}]
     assert _responsible(members, np.array([0, 20, 21, 60, 99])).tolist() == [0, 0, 1, 1, 1]
@@ -112,6 +191,7 @@ def test_responsible_interaction_is_the_first_not_yet_ended():
 FPS, T, START, END, BEST = 10.0, 70, 24, 38, 31
 SQUARE = 0.05  # half-width of the object's front face, metres
 WALL_Z, OBJECT_Z = 1.0, 0.5
+OBJECT_RGB, WALL_RGB = (200, 30, 30), (180, 150, 110)
 
 
 def _object_offset(t: int) -> float:
@@ -153,6 +233,7 @@ class _Scene:
             candidate=obj & (START <= t <= END),
             distance=np.where(moved, 0.5, 0.0).astype(np.float16),
             camera=self.cameras[t],
+            rgb=np.where(obj[..., None], OBJECT_RGB, WALL_RGB).astype(np.uint8),
         )
 
 
@@ -179,6 +260,167 @@ def test_tracks_an_object_lifted_put_down_and_left_out_of_view():
     assert np.allclose(poses[BEST][:3, :3], np.eye(3)) and np.abs(poses[BEST][:3, 3] - centroid).max() < 2e-3
     lifted = poses[END][:3, 3] - poses[START][:3, 3]
     assert lifted == pytest.approx([0.0, -0.15, 0.0], abs=0.01)  # tracked through the interaction (measured -0.154)
+
+
+def _track(scene: _Scene, seed: TrackSeed, params: TrackingParams) -> tuple[np.ndarray, np.ndarray]:
+    """(T,h,w) masks and the per-frame IoU with the truth (1 where both are empty)."""
+    masks = np.zeros((T, H, W), bool)
+
+    def write(a: int, m: np.ndarray) -> None:
+        masks[a : a + len(m)] = m
+
+    GeometricTracker(params, rho_m=0.02).track(scene, seed, write)
+    truth = np.stack([scene.truth(t) for t in range(T)])
+    union = (masks | truth).reshape(T, -1).sum(axis=1)
+    return masks, np.where(union > 0, (masks & truth).reshape(T, -1).sum(axis=1) / np.maximum(union, 1), 1.0)
+
+
+def test_a_detected_span_starting_before_the_lift_keeps_the_resting_mask():
+    # discovery opened the interaction 6 frames before the hand lifts the object: no candidate and no motion
+    # there, so no pose; the object still rests in its place and its mask must not be empty
+    scene = _Scene()
+    _, iou = _track(scene, TrackSeed(id=0, start=START - 6, end=END, best_frame=BEST, mask=scene.frame(BEST).candidate), TrackingParams(place_window_s=1.0))
+    assert iou[START - 6 : START].min() >= 0.9  # measured 1.00; empty masks (0.00) before the fallback
+
+
+class _PeekingScene(_Scene):
+    """The camera looks 0.27 m to the side from frame 8 until the interaction: the object is half out of the
+    image in the seconds before the hand takes it, in full view before that."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.cameras[8:START, 0, 3] += 0.27
+
+
+def test_the_resting_place_is_learnt_from_the_whole_rest_not_only_the_last_seconds():
+    scene = _PeekingScene()
+    seed = TrackSeed(id=0, start=START, end=END, best_frame=BEST, mask=scene.frame(BEST).candidate)
+    _, iou = _track(scene, seed, TrackingParams())
+    assert iou[:8].min() >= 0.9  # measured 1.00
+    _, iou_short = _track(scene, seed, TrackingParams(place_window_s=1.0, colour_ring_px=0))
+    assert iou_short[:8].max() < 0.7  # the part seen in the last second only (measured 0.42 without colour)
+
+
+class _FlickeringNeighbourScene(_Scene):
+    """A second slab stands 1.5 cm beside the object, never moved; every 4th frame its depth drops out to the
+    wall behind (as a table's depth does now and then at a grazing angle)."""
+
+    def neighbour(self, t: int) -> np.ndarray:
+        u, v = np.meshgrid(np.arange(W), np.arange(H))
+        x = (u - K[0, 2]) / K[0, 0] * OBJECT_Z + self.cameras[t][0, 3]
+        y = (v - K[1, 2]) / K[1, 1] * OBJECT_Z
+        return (x >= SQUARE + 0.015) & (x <= SQUARE + 0.04) & (np.abs(y) <= SQUARE)
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        if t % 4:
+            f.depth[self.neighbour(t)] = OBJECT_Z
+        return f
+
+
+def test_a_neighbour_seen_through_now_and_then_is_not_part_of_the_resting_place():
+    scene = _FlickeringNeighbourScene()
+    masks, iou = _track(scene, TrackSeed(id=0, start=START, end=END, best_frame=BEST, mask=scene.frame(BEST).candidate), TrackingParams())
+    solid = [t for t in range(START) if t % 4]
+    assert not any((masks[t] & scene.neighbour(t)).any() for t in solid)
+    assert iou[solid].min() >= 0.9  # measured 1.00
+
+
+class _MixedOutlineScene(_Scene):
+    """The object's outline pixels (one pixel wide) carry the wall's depth, as mixed pixels at a silhouette do."""
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        obj = self.truth(t)
+        outline = obj & ~ndimage.binary_erosion(obj)
+        f.depth[outline] = WALL_Z
+        f.distance[outline] = 0.0
+        return f
+
+
+def test_the_outline_without_depth_is_taken_back_by_colour():
+    scene = _MixedOutlineScene()
+    seed = TrackSeed(id=0, start=START, end=END, best_frame=BEST, mask=scene.frame(BEST).candidate)
+    resting = [t for t in range(T) if not START <= t <= END and scene.truth(t).sum() >= 100]  # in full view
+    _, iou = _track(scene, seed, TrackingParams(place_window_s=1.0))
+    assert iou[resting].min() >= 0.9  # measured 1.00
+    _, depth_only = _track(scene, seed, TrackingParams(place_window_s=1.0, colour_ring_px=0))
+    assert depth_only[resting].max() < 0.9  # the outline missed
+
+
+class _HandBesideScene(_Scene):
+    """Before the interaction a hand (skin-coloured, 10 cm in front of the object) stands right of the
+    object, touching its silhouette."""
+
+    def hand(self, t: int) -> np.ndarray:
+        obj = self.truth(t)
+        if t >= START or not obj.any():
+            return np.zeros_like(obj)
+        right = np.flatnonzero(obj.any(axis=0)).max()
+        hand = np.zeros_like(obj)
+        hand[obj.any(axis=1), right + 1 : right + 6] = True
+        return hand
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        hand = self.hand(t)
+        f.depth[hand] = OBJECT_Z - 0.1
+        f.rgb[hand] = (224, 172, 140)
+        f.arm[hand] = True
+        return f
+
+
+def test_the_mask_reaches_the_hand_it_touches():
+    # the depth mask keeps a margin from the (dilated) arm; colour takes the object's pixels back up to the arm
+    scene = _HandBesideScene()
+    seed = TrackSeed(id=0, start=START, end=END, best_frame=BEST, mask=scene.frame(BEST).candidate)
+    touched = [t for t in range(START) if scene.hand(t).any()]
+    _, iou = _track(scene, seed, TrackingParams(place_window_s=1.0))
+    assert iou[touched].min() >= 0.95  # measured 1.00
+    _, depth_only = _track(scene, seed, TrackingParams(place_window_s=1.0, colour_ring_px=0))
+    assert depth_only[touched].max() < 0.95
+
+
+class _PushedScene(_Scene):
+    """The hand, standing right of the object, pushes it 6 cm away from the camera during the interaction."""
+
+    def depth_of_object(self, t: int) -> float:
+        return OBJECT_Z + 0.06 * float(np.clip((t - START) / (END - START), 0.0, 1.0))
+
+    def truth(self, t: int) -> np.ndarray:
+        z = self.depth_of_object(t)
+        u, v = np.meshgrid(np.arange(W), np.arange(H))
+        x = (u - K[0, 2]) / K[0, 0] * z + self.cameras[t][0, 3]
+        y = (v - K[1, 2]) / K[1, 1] * z
+        return (np.abs(x) <= SQUARE) & (np.abs(y) <= SQUARE)
+
+    def hand(self, t: int) -> np.ndarray:
+        obj = self.truth(t)
+        hand = np.zeros_like(obj)
+        if START <= t <= END:
+            right = np.flatnonzero(obj.any(axis=0)).max()
+            hand[obj.any(axis=1), right + 1 : right + 6] = True
+        return hand
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        obj, hand = self.truth(t), self.hand(t)
+        f.depth[obj] = self.depth_of_object(t)
+        f.depth[hand] = OBJECT_Z - 0.1
+        f.rgb[hand] = (224, 172, 140)
+        f.arm[hand] = True
+        return f
+
+
+def test_a_detected_span_starting_late_keeps_the_object_in_the_hand():
+    # discovery opened the interaction 6 frames after the push began; from 1 cm back the place is seen through
+    scene = _PushedScene()
+    seed = TrackSeed(id=0, start=START + 6, end=END, best_frame=BEST, mask=scene.frame(BEST).candidate)
+    late = [START + 3, START + 4, START + 5]
+    _, iou = _track(scene, seed, TrackingParams(place_window_s=1.0))
+    assert iou[late].min() >= 0.9  # measured 1.00
+    _, no_margin = _track(scene, seed, TrackingParams(place_window_s=1.0, held_margin_s=0.0))
+    assert no_margin[late].max() < 0.5  # empty: the place is seen through
 
 
 def test_a_duplicates_poses_are_reexpressed_in_the_survivors_object_frame():
