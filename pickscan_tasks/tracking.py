@@ -803,7 +803,7 @@ class GeometricTracker:
         poses = np.full((T, 4, 4), np.nan)
         model, origin = self._seed(video, seed)
         best = video.frame(seed.best_frame)
-        colours = learn_object_colours(best.rgb, best.candidate, _dilate(best.arm, p.arm_dilation_px), (p.colour_gap_px, p.colour_surround_px), p.colour_bins)
+        colours = learn_object_colours(best.rgb, seed.mask, _dilate(best.arm, p.arm_dilation_px), (p.colour_gap_px, p.colour_surround_px), p.colour_bins)
         before = after = None
         if origin is not None and len(model):
             b = seed.best_frame
