@@ -47,13 +47,14 @@ def is_scan_folder(path: Path) -> bool:
 
 def find_scans(dataset: Path, only: tuple[str, ...] | None = None) -> list[Path]:
     """The scan folders of ``dataset`` (its sub-folders, by name, or ``dataset`` itself when it is one),
-    restricted to the names in ``only`` when given."""
+    restricted to the names in ``only`` when given. Hidden folders are skipped: the generator writes into
+    ``.<name>.tmp-<pid>`` and an interrupted run leaves one behind."""
     dataset = Path(dataset)
     if not dataset.is_dir():
         raise ScanInputError(dataset, "is not a folder of scans")
     if is_scan_folder(dataset):
         return [dataset]
-    scans = sorted(p for p in dataset.iterdir() if p.is_dir() and is_scan_folder(p) and (only is None or p.name in only))
+    scans = sorted(p for p in dataset.iterdir() if p.is_dir() and not p.name.startswith(".") and is_scan_folder(p) and (only is None or p.name in only))
     if not scans:
         raise ScanInputError(dataset, "holds no scan folder (a folder with scan.r3d and gt.zarr)")
     return scans

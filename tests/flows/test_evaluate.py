@@ -14,7 +14,7 @@ import pytest
 import zarr
 
 from flows.benchmark import benchmark_plan, generate_scan, parse_plan
-from flows.evaluate import evaluate, method_config
+from flows.evaluate import evaluate, find_scans, method_config
 from pickscan_tasks.config import PickScanConfig
 from pickscan_tasks.tracking import camera_points
 from storage.errors import ScanInputError
@@ -244,3 +244,15 @@ def test_small_benchmark_generates_then_reuses(prefect_server, tmp_path):
     assert generate_scan.fn("tiny", 3, 40, scan) == scan and (scan / "scan.r3d").stat().st_mtime_ns == made  # reused
     bad = run_cli("benchmark", "--out", out, "--presets", "nope")
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "unknown preset" in bad.stderr
+
+
+def test_find_scans_skips_hidden_leftovers_and_honours_only(tmp_path):
+    for name in ("b-s0", "a-s0", ".a-s1.tmp-123", "not-a-scan"):
+        (tmp_path / name / "gt.zarr").mkdir(parents=True)
+        if name != "not-a-scan":
+            (tmp_path / name / "scan.r3d").write_bytes(b"")
+            (tmp_path / name / "gt.zarr" / "zarr.json").write_text("{}")
+    assert [p.name for p in find_scans(tmp_path)] == ["a-s0", "b-s0"]
+    assert [p.name for p in find_scans(tmp_path, ("b-s0",))] == ["b-s0"]
+    with pytest.raises(ScanInputError, match="holds no scan folder"):
+        find_scans(tmp_path / "not-a-scan")
