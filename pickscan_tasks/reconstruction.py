@@ -109,6 +109,20 @@ def select_frames(span: tuple[int, int], usable: np.ndarray, params: Reconstruct
     return inside.astype(int), outside.astype(int)
 
 
+def reference_frame(usable: np.ndarray, best_frame: int, span: tuple[int, int]) -> int | None:
+    """The frame that fixes the object frame: the best frame when usable, else the usable frame nearest to it
+    inside the inclusive ``span``, else the usable frame nearest to it anywhere (lower index on ties); None
+    when no frame is usable. The tracker's object-to-world pose relates any of them to the best frame's
+    object frame, so the mesh lands in the same frame whichever is taken."""
+    candidates = np.flatnonzero(usable)
+    if not len(candidates):
+        return None
+    first, last = span
+    inside = candidates[(candidates >= first) & (candidates <= last)]
+    pool = inside if len(inside) else candidates
+    return int(pool[np.argmin(np.abs(pool - best_frame))])
+
+
 def fusable_mask(object_mask: np.ndarray, arm_mask: np.ndarray, depth: np.ndarray, params: ReconstructionParams) -> np.ndarray:
     """(h,w) bool pixels of the object that may be fused: eroded object mask, minus the dilated arm, with depth."""
     mask = object_mask.astype(np.uint8)
@@ -477,7 +491,7 @@ def reconstruct_object(read: Callable[[int], FrameData], K: np.ndarray, span: tu
         read: frame index -> :class:`FrameData`.
         K: (3,3) intrinsics of the working resolution.
         span: inclusive ``(first, last)`` handled frames.
-        best_frame: the reference frame (it fixes the object frame; it must be usable).
+        best_frame: the reference frame (it fixes the object frame; it must be usable; see :func:`reference_frame`).
         usable: (T,) bool frames with a tracker pose and a fusable mask of at least ``min_mask_fraction``.
         T_wc: (T,4,4) camera-to-world.
         T_wo: (T,4,4) the tracker's object-to-world, NaN where unknown.
@@ -605,10 +619,12 @@ def reconstruct_stored_object(store: ScanStore, record: dict, params: Reconstruc
     """:func:`reconstruct_object` for object ``record["id"]`` of the store (frames read once, kept in memory)."""
     object_id = str(record["id"])
     usable = usable_frames(store, object_id, params)
-    best = int(record["best_frame"])
-    if not usable[best]:
-        raise ScanInputError(store.path, f"object {object_id}: its best frame has no pose or no mask", best)
     span = (int(record["start"]), int(record["end"]))
+    # the tracker can lose the best frame's pose (the depth there seen behind its model); any tracked frame
+    # fixes the same object frame
+    best = reference_frame(usable, int(record["best_frame"]), span)
+    if best is None:
+        raise ScanInputError(store.path, f"object {object_id}: no frame has both a tracker pose and a mask", int(record["best_frame"]))
     inside, resting = select_frames(span, usable, params)
     frames = load_object_frames(store, object_id, np.unique(np.r_[inside, resting, best]))
     T_wo = np.asarray(store.root["objects"][object_id]["poses"][...])

@@ -836,7 +836,8 @@ class GeometricTracker:
                 frame = video.frame(t)
                 if seed.start <= t <= seed.end:
                     mask, gone = (self._mask(video, frame, model, poses[t]) if np.isfinite(poses[t, 0, 0]) else (None, False))
-                    if gone:
+                    if gone and t != seed.best_frame:
+                        # the seed says where the object is in its best frame, whatever the depth behind it
                         poses[t] = np.nan
                     mask = self._with_candidate(frame, mask)
                     held = self._held(frame, colours) if colours is not None else None

@@ -17,6 +17,7 @@ from pickscan_tasks.reconstruction import (
     propagate_keyframe_corrections,
     reconstruct_object,
     refined_object_poses,
+    reference_frame,
     select_frames,
     Track,
 )
@@ -220,6 +221,17 @@ def test_frame_choice_strides_the_span_and_spreads_resting_frames():
     inside, resting = select_frames((30, 60), usable, params)
     assert inside.tolist() == [30, 35, 45, 50, 55, 60]
     assert resting.tolist() == [0, 20, 70, 90]  # 0, 10, 20, 70, 80, 90 thinned to 4
+
+
+def test_reference_frame_is_the_best_frame_or_the_nearest_usable_one_in_the_span():
+    usable = np.zeros(20, bool)
+    usable[[2, 9, 13, 17]] = True
+    assert reference_frame(usable, 9, (5, 15)) == 9
+    assert reference_frame(usable, 11, (5, 15)) == 9  # 9 and 13 tie: the lower
+    assert reference_frame(usable, 12, (5, 15)) == 13
+    assert reference_frame(usable, 16, (10, 16)) == 13  # 17 is nearer but outside the span
+    assert reference_frame(usable, 7, (5, 8)) == 9  # nothing usable inside: the nearest anywhere
+    assert reference_frame(np.zeros(20, bool), 7, (5, 8)) is None
 
 
 def test_fusable_mask_removes_the_dilated_arm_the_rim_and_depthless_pixels():
