@@ -265,7 +265,8 @@ def on_plane(points: np.ndarray, plane: np.ndarray, tolerance: float) -> np.ndar
 
 def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, params: CandidateParams, table_plane: np.ndarray | None = None) -> Candidate:
     """The candidate object mask of one frame: moving minus the (dilated) arm, the table and depth edges, the
-    blob nearest the fingertips.
+    blob nearest the fingertips, grown back over its outline, its depth holes and the arm's band
+    (:func:`grow_blob`).
 
     Args:
         moving: (h, w) bool moving mask; pixels without depth are expected to be False already.
@@ -302,7 +303,69 @@ def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, para
         # (paper-1 s0: 0.3 m for a second mid-interaction, which closed it).
         return Candidate(np.zeros((h, w), dtype=bool), float("nan") if np.isnan(choice.distance) else float("inf"))
     blob = labels == choice.label
-    return Candidate(blob | edge_neighbours(blob, free & edges, points, params.depth_edge_m), choice.distance)
+    blob |= edge_neighbours(blob, free & edges, points, params.depth_edge_m)
+    if params.grow_px > 0:
+        # the outline, the depth holes and the band the dilated arm took: off the scene, not arm, not table
+        # (moving is False without depth, so the depth-less pixels are added back here)
+        grow_into = (moving | ~np.isfinite(points[..., 2])) & ~arm
+        if table_plane is not None and params.table_plane_m > 0:
+            grow_into &= ~on_plane(points, table_plane, params.table_plane_m)
+        blob = grow_blob(blob, grow_into, points, params.grow_px, params.grow_gap_m)
+    return Candidate(blob, choice.distance)
+
+
+#: The 8 neighbour offsets (dy, dx).
+_NEIGHBOURS_8 = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
+
+
+def grow_blob(blob: np.ndarray, allowed: np.ndarray, points: np.ndarray, steps: int, max_gap: float) -> np.ndarray:
+    """Grow ``blob`` by up to ``steps`` pixels into ``allowed`` pixels that continue its surface.
+
+    Each step adds the allowed pixels 8-adjacent to the blob that either have no point, or whose point is
+    within ``max_gap`` metres of an adjacent blob pixel's point (a depth-less blob pixel vouches for
+    nothing, so growth cannot jump across a hole onto another surface). The candidate blob loses its outline
+    to the depth-edge cut, the band beside the hand to the arm's dilation and its depth holes to the moving
+    test; on paper-1, clutter and lego-grid s0 these were all of its error at the best frames (no false
+    positive pixel, 250-400 missed).
+
+    Args:
+        blob: (h,w) bool; allowed: (h,w) bool; points: (h,w,3) world points in metres, NaN without depth.
+        steps: at most this many pixels of growth; max_gap: metres.
+
+    Returns:
+        (h,w) bool, a superset of ``blob``.
+    """
+    if not blob.any() or steps <= 0:
+        return blob.copy()
+    h, w = blob.shape
+    rows, cols = np.flatnonzero(blob.any(axis=1)), np.flatnonzero(blob.any(axis=0))
+    # work in the blob's box grown by steps + 1 (a one-pixel frame of "not allowed" stops growth at the edge)
+    y0, y1 = rows[0] - steps - 1, rows[-1] + steps + 2
+    x0, x1 = cols[0] - steps - 1, cols[-1] + steps + 2
+    pad = ((max(0, -y0), max(0, y1 - h)), (max(0, -x0), max(0, x1 - w)))
+    crop = (slice(max(0, y0), min(h, y1)), slice(max(0, x0), min(w, x1)))
+    grown = np.pad(blob[crop], pad)
+    ok = np.pad(allowed[crop], pad)
+    pts = np.pad(points[crop], (*pad, (0, 0)), constant_values=np.nan)
+    depthless = ~np.isfinite(pts[..., 2])
+    limit = max_gap * max_gap
+    H, W = grown.shape
+    inner = (slice(1, H - 1), slice(1, W - 1))
+    for _ in range(steps):
+        vouching = grown & ~depthless
+        add = np.zeros((H - 2, W - 2), bool)
+        for dy, dx in _NEIGHBOURS_8:
+            nb = (slice(1 + dy, H - 1 + dy), slice(1 + dx, W - 1 + dx))
+            with np.errstate(invalid="ignore"):
+                close = _squared_gap(pts[inner], pts[nb]) <= limit
+            add |= grown[nb] & (depthless[inner] | (vouching[nb] & close))
+        add &= ok[inner] & ~grown[inner]
+        if not add.any():
+            break
+        grown[inner] |= add
+    out = blob.copy()
+    out[crop] = grown[pad[0][0] : H - pad[0][1], pad[1][0] : W - pad[1][1]]
+    return out
 
 
 def edge_neighbours(blob: np.ndarray, allowed: np.ndarray, points: np.ndarray, max_gap: float) -> np.ndarray:

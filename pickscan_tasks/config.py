@@ -239,6 +239,16 @@ class CandidateParams(Section):
     """Neighbouring pixels whose 3D points are farther apart than this are not connected: a held object and the
     wall behind it are one region in the image but not in space (and flying pixels at edges are dropped)."""
 
+    grow_px: int = Field(3, ge=0)
+    """The chosen blob grows by up to this many pixels into off-scene (or depth-less), non-arm, non-table pixels
+    that continue its surface: its outline, its depth holes and the band the arm's dilation took. Best-frame
+    IoU on 7 objects of paper-1, clutter and lego-grid s0: 0.660 without, 0.805 / 0.847 / 0.857 with 2 / 3 / 4
+    pixels (1 cm gap). 0 turns it off."""
+
+    grow_gap_m: float = Field(0.01, gt=0)
+    """A pixel joins by growth when its 3D point is within this of an adjacent blob pixel's (or has no depth);
+    2 and 4 cm gave 0.836 and 0.835 at 3 pixels."""
+
 
 class InteractionParams(Section):
     """Interaction periods from the two fingertip distance signals."""

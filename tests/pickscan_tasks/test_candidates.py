@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
 
-from pickscan_tasks.candidates import candidate_mask, choose_blob, depth_edges, edge_neighbours, fingertip_mask, fingertip_static_distance, on_plane, split_blobs
+from pickscan_tasks.candidates import candidate_mask, choose_blob, depth_edges, edge_neighbours, fingertip_mask, fingertip_static_distance, grow_blob, on_plane, split_blobs
 from pickscan_tasks.config import CandidateParams
 
 NAN = np.nan
@@ -265,7 +265,7 @@ def candidate_scene():
 
 def test_candidate_excludes_dilated_arm_and_keeps_nearest_blob():
     moving, arm, pts = candidate_scene()
-    params = CandidateParams(min_blob_fraction=10 / 400, arm_dilation_px=1)
+    params = CandidateParams(min_blob_fraction=10 / 400, arm_dilation_px=1, grow_px=0)
     cand = candidate_mask(moving, arm, pts, params).mask
     expected = np.zeros((20, 20), dtype=bool)
     expected[5:9, 8:12] = True  # row 9 is within one pixel of the arm: removed with it
@@ -286,7 +286,7 @@ def test_candidate_never_takes_the_table():
     moving, arm, pts = candidate_scene()  # every point lies on the plane z = 1
     lifted = pts.copy()
     lifted[5:10, 8:12, 2] = 0.97  # the held object, 3 cm off that plane
-    params = CandidateParams(min_blob_fraction=10 / 400, arm_dilation_px=1, depth_edge_m=0.5)
+    params = CandidateParams(min_blob_fraction=10 / 400, arm_dilation_px=1, depth_edge_m=0.5, grow_px=0)
     table = np.array([0, 0, 1.0, -1.0])
     cand = candidate_mask(moving, arm, lifted, params, table_plane=table).mask
     expected = np.zeros((20, 20), dtype=bool)
@@ -402,3 +402,63 @@ def test_edge_neighbours_restore_the_objects_outline_not_the_far_side():
     # NaN neighbours are never close
     pts[0, 3] = np.nan
     assert not edge_neighbours(blob, edges, pts, 0.03).any()
+
+
+# --- grow_blob ------------------------------------------------------------------------------------------
+
+
+def test_grow_blob_adds_one_ring_per_step_on_a_continuous_surface():
+    pts = plane_points(9, 9, step=0.005)  # neighbours 5 mm apart, diagonals 7 mm
+    blob = np.zeros((9, 9), bool)
+    blob[4, 4] = True
+    allowed = np.ones((9, 9), bool)
+    one = grow_blob(blob, allowed, pts, steps=1, max_gap=0.01)
+    np.testing.assert_array_equal(one, np.pad(np.ones((3, 3), bool), 3))
+    two = grow_blob(blob, allowed, pts, steps=2, max_gap=0.01)
+    np.testing.assert_array_equal(two, np.pad(np.ones((5, 5), bool), 2))
+    # a 4 mm gap limit keeps the diagonals (7 mm) out: a plus, then a diamond
+    plus = grow_blob(blob, allowed, pts, steps=1, max_gap=0.004)
+    assert plus.sum() == 1  # 5 mm > 4 mm: nothing joins
+    cross = grow_blob(blob, allowed, pts, steps=1, max_gap=0.006)
+    assert cross.sum() == 5 and cross[3, 4] and cross[4, 3] and not cross[3, 3]
+    assert not grow_blob(np.zeros((9, 9), bool), allowed, pts, 3, 0.01).any()
+
+
+def test_grow_blob_stops_at_depth_steps_and_disallowed_pixels():
+    pts = plane_points(7, 7, step=0.005)
+    pts[:, 5:, 2] = 1.05  # columns 5..6 are a surface 5 cm behind
+    blob = np.zeros((7, 7), bool)
+    blob[2:5, 2:4] = True
+    allowed = np.ones((7, 7), bool)
+    allowed[0, :] = False  # say, the arm
+    out = grow_blob(blob, allowed, pts, steps=3, max_gap=0.01)
+    expected = np.zeros((7, 7), bool)
+    expected[1:7, 0:5] = True  # rows 1..6, columns 0..4: not row 0 (disallowed), not behind the step
+    np.testing.assert_array_equal(out, expected)
+
+
+def test_grow_blob_fills_depth_holes_but_does_not_vouch_across_them():
+    pts = plane_points(1, 6, step=0.005)  # one row: blob at column 0, a hole at column 1
+    pts[0, 1] = NAN
+    blob = np.array([[True, False, False, False, False, False]])
+    out = grow_blob(blob, np.ones((1, 6), bool), pts, steps=4, max_gap=0.01)
+    # the hole joins; column 2 has depth and its only grown neighbour (the hole) has none: growth stops
+    np.testing.assert_array_equal(out, [[True, True, False, False, False, False]])
+
+
+def test_grow_blob_at_the_image_border():
+    pts = plane_points(4, 4, step=0.005)
+    blob = np.zeros((4, 4), bool)
+    blob[0, 0] = True
+    out = grow_blob(blob, np.ones((4, 4), bool), pts, steps=2, max_gap=0.01)
+    np.testing.assert_array_equal(out, np.pad(np.ones((3, 3), bool), ((0, 1), (0, 1))))
+
+
+def test_candidate_grows_back_the_band_the_dilated_arm_took():
+    moving, arm, _ = candidate_scene()
+    pts = plane_points(20, 20, step=0.005)
+    params = CandidateParams(min_blob_fraction=10 / 400, arm_dilation_px=1, grow_px=1, grow_gap_m=0.01, max_fingertip_distance_m=0.05)
+    cand = candidate_mask(moving, arm, pts, params).mask
+    expected = np.zeros((20, 20), dtype=bool)
+    expected[5:10, 8:12] = True  # row 9 comes back; the arm (row 10) and the non-moving columns 7, 12 stay out
+    np.testing.assert_array_equal(cand, expected)
