@@ -292,27 +292,42 @@ def scene_and_arm_samples(
     return arm_px, scene_px
 
 
-def later_arm_colours(region_rgb: np.ndarray, first: ColourModel, scene_rgb: np.ndarray) -> np.ndarray:
+#: A colour recurs in the later arm-like regions when it fills at least RECURRING_BIN_SHARE of the region in at
+#: least RECURRING_FRAME_SHARE of the later frames that have one.
+RECURRING_BIN_SHARE = 0.01
+RECURRING_FRAME_SHARE = 0.5
+
+
+def later_arm_colours(regions: list[np.ndarray], first: ColourModel, scene_rgb: np.ndarray) -> np.ndarray:
     """The pixels of later arm-like regions whose colours may be learned as the arm's.
 
     After the first seconds, what is in front of the scene and reaches the border is the arm plus, at times, a
     held object. The object was on the table through the static phase, so its colours are the scene's; the
-    parts of the arm the first seconds did not show (a sleeve that enters after the hand) are new to the scene.
-    A pixel is kept when the first model already calls it arm (log-odds >= 0) or its colour is new to the
-    scene (:data:`NOVEL_SCENE_PROBABILITY`).
+    parts of the arm the first seconds did not show (a sleeve that enters after the hand) are new to the scene,
+    or, when the scene holds the same colour (paper-3: a blue sleeve and a blue can), recur: the sleeve is in
+    view whenever the arm is, a held object only while it is handled. A pixel is kept when the first model
+    already calls it arm (log-odds >= 0), its colour is new to the scene (:data:`NOVEL_SCENE_PROBABILITY`), or
+    its colour recurs (:data:`RECURRING_BIN_SHARE`, :data:`RECURRING_FRAME_SHARE`).
 
     Args:
-        region_rgb: (N,3) uint8 pixels of the later frames' border-connected in-front regions.
+        regions: per later frame, (N_i,3) uint8 pixels of its border-connected in-front regions.
         first: the model learned from the first seconds.
         scene_rgb: (M,3) uint8 scene samples that model was learned against.
 
     Returns:
-        (K,3) uint8, K <= N.
+        (K,3) uint8, K <= sum of N_i.
     """
     size = first.log_odds.size
     scene_share = np.bincount(colour_bins(scene_rgb, first.bins).ravel(), minlength=size) / max(len(scene_rgb), 1)
-    b = colour_bins(region_rgb, first.bins)
-    return region_rgb[(first.log_odds[b] >= 0) | (scene_share[b] < NOVEL_SCENE_PROBABILITY)]
+    per_frame = [colour_bins(r, first.bins) for r in regions if len(r)]
+    if not per_frame:
+        return np.zeros((0, 3), np.uint8)
+    presence = np.zeros(size)
+    for b in per_frame:
+        presence += np.bincount(b, minlength=size) >= RECURRING_BIN_SHARE * len(b)
+    recurring = presence >= RECURRING_FRAME_SHARE * len(per_frame)
+    b = np.concatenate(per_frame)
+    return np.concatenate([r for r in regions if len(r)])[(first.log_odds[b] >= 0) | (scene_share[b] < NOVEL_SCENE_PROBABILITY) | recurring[b]]
 
 
 @dataclass
@@ -402,8 +417,8 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
     )
     model = ColourModel.learn(arm_px, scene_px, params.color_bins)
     if later:
-        later_px = np.concatenate([rgb[f][arm_region(f, later_lag)[0]] for f in later])
-        model = ColourModel.learn(np.concatenate([arm_px, later_arm_colours(later_px, model, scene_px)]), scene_px, params.color_bins)
+        regions = [rgb[f][arm_region(f, later_lag)[0]] for f in later]
+        model = ColourModel.learn(np.concatenate([arm_px, later_arm_colours(regions, model, scene_px)]), scene_px, params.color_bins)
     return AppearanceSegmenter(model, static_end, rho, params)
 
 

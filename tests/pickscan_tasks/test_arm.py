@@ -12,6 +12,7 @@ from pickscan_tasks.arm import (
     arm_learning_mask,
     border_components,
     colour_bins,
+    later_arm_colours,
     near_points,
 )
 from pickscan_tasks.config import ArmParams
@@ -19,6 +20,8 @@ from pickscan_tasks.config import ArmParams
 SKIN = (224, 172, 140)
 WOOD = (150, 100, 60)
 RED = (200, 30, 30)
+BLUE = (40, 60, 160)
+GREEN = (40, 170, 60)
 
 
 def test_colour_bins_pin():
@@ -89,3 +92,23 @@ def test_ground_truth_backend_reads_the_arm_id():
     instance[1, 1, 1] = 2
     masks = GroundTruthSegmenter(instance).segment(np.zeros((2, 4, 4, 3), np.uint8), np.zeros((2, 4, 4)), start=1)
     assert masks.shape == (2, 4, 4) and masks[0, 0, 0] and masks.sum() == 1
+
+
+def test_later_arm_colours_keep_arm_like_novel_and_recurring_colours_not_a_held_objects():
+    def px(colour, n):
+        return np.tile(np.array(colour, np.uint8), (n, 1))
+
+    # the scene: wood, a red object and a blue can; the first seconds showed only the skin
+    scene = np.concatenate([px(WOOD, 9000), px(RED, 500), px(BLUE, 500)])
+    first = ColourModel.learn(px(SKIN, 1000), scene, 32)
+    # four later frames: skin and a blue sleeve in each, the red object held in one, a green glove in one
+    regions = [np.concatenate([px(SKIN, 300), px(BLUE, 600)]) for _ in range(4)]
+    regions[1] = np.concatenate([regions[1], px(RED, 400)])
+    regions[2] = np.concatenate([regions[2], px(GREEN, 50)])
+    kept = later_arm_colours(regions + [np.zeros((0, 3), np.uint8)], first, scene)
+    colours = {tuple(c): n for c, n in zip(*np.unique(kept, axis=0, return_counts=True))}
+    assert colours == {SKIN: 1200, BLUE: 2400, GREEN: 50}  # arm-like, recurring (4 of 4 frames), novel; red: 1 of 4
+    # the sleeve in only one frame of four is neither novel nor recurring
+    once = [regions[0]] + [px(SKIN, 300) for _ in range(3)]
+    assert BLUE not in {tuple(c) for c in later_arm_colours(once, first, scene)}
+    assert later_arm_colours([], first, scene).shape == (0, 3)
