@@ -290,8 +290,9 @@ def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, para
         kernel = np.ones((2 * r + 1, 2 * r + 1), dtype=np.uint8)
         removed = cv2.dilate(arm.view(np.uint8), kernel).view(bool)
     free = moving & ~removed
-    if table_plane is not None and params.table_plane_m > 0:
-        free &= ~on_plane(points, table_plane, params.table_plane_m)
+    table = on_plane(points, table_plane, params.table_plane_m) if table_plane is not None and params.table_plane_m > 0 else None
+    if table is not None:
+        free &= ~table
     edges = depth_edges(points, params.depth_edge_m)
     objects = free & ~edges
     min_area = int(round(params.min_blob_fraction * h * w))
@@ -308,8 +309,8 @@ def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, para
         # the outline, the depth holes and the band the dilated arm took: off the scene, not arm, not table
         # (moving is False without depth, so the depth-less pixels are added back here)
         grow_into = (moving | ~np.isfinite(points[..., 2])) & ~arm
-        if table_plane is not None and params.table_plane_m > 0:
-            grow_into &= ~on_plane(points, table_plane, params.table_plane_m)
+        if table is not None:
+            grow_into &= ~table
         blob = grow_blob(blob, grow_into, points, params.grow_px, params.grow_gap_m)
     return Candidate(blob, choice.distance)
 
@@ -351,14 +352,14 @@ def grow_blob(blob: np.ndarray, allowed: np.ndarray, points: np.ndarray, steps: 
     limit = max_gap * max_gap
     H, W = grown.shape
     inner = (slice(1, H - 1), slice(1, W - 1))
+    neighbours = [(slice(1 + dy, H - 1 + dy), slice(1 + dx, W - 1 + dx)) for dy, dx in _NEIGHBOURS_8]
+    with np.errstate(invalid="ignore"):
+        close = [_squared_gap(pts[inner], pts[nb]) <= limit for nb in neighbours]
     for _ in range(steps):
         vouching = grown & ~depthless
         add = np.zeros((H - 2, W - 2), bool)
-        for dy, dx in _NEIGHBOURS_8:
-            nb = (slice(1 + dy, H - 1 + dy), slice(1 + dx, W - 1 + dx))
-            with np.errstate(invalid="ignore"):
-                close = _squared_gap(pts[inner], pts[nb]) <= limit
-            add |= grown[nb] & (depthless[inner] | (vouching[nb] & close))
+        for nb, near in zip(neighbours, close):
+            add |= grown[nb] & (depthless[inner] | (vouching[nb] & near))
         add &= ok[inner] & ~grown[inner]
         if not add.any():
             break
