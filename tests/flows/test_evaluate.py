@@ -7,6 +7,8 @@ import csv
 import itertools
 import json
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -123,6 +125,14 @@ def test_eval_tables_agree_with_a_recomputation(evaluated):
     # chamfer 1.88 cm measured, against ours' 0.23 and 1.97 cm)
     oracle = rows[("tiny", "oracle-mask")]
     assert number(oracle["mask_iou"]) >= MIN_MASK_IOU and 0 < number(oracle["chamfer_cm"]) < 5
+
+
+def test_the_independent_recomputation_script_agrees(evaluated):
+    dataset, results, _ = evaluated
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "recompute_results.py"
+    done = subprocess.run([sys.executable, str(script), str(results), str(dataset), "--min-mask-iou", str(MIN_MASK_IOU)], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "0 figure(s) differ" in done.stdout and "chamfer_cm" in done.stdout
 
 
 def yaml_arm_backend(run: Path) -> str:
