@@ -15,6 +15,11 @@ every surviving object's masks with the ground truth and prints the figures of i
   the cores, and the machine may be shared) and frames / CPU seconds of its thread (one core's worth).
 
     .venv/bin/python benchmarks/tracking.py /tmp/bench [--out /tmp/tracking-runs] [--only twice-s0 ...] [--set arm.backend=gt]
+    .venv/bin/python benchmarks/tracking.py /tmp/bench --runs RESULTS/runs --method ours   # score an evaluation's runs
+
+With ``--runs`` nothing is run: the run folders ``RUNS/<scan>/<method>/`` that `pickscan eval` or `pickscan
+benchmark` left are scored as they are (scans without one are skipped), speeds being those recorded when the
+tracking was computed.
 """
 
 from __future__ import annotations
@@ -137,19 +142,29 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=None)
     parser.add_argument("--only", nargs="*", default=None)
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="passed to pickscan run")
+    parser.add_argument("--runs", type=Path, default=None, help="score existing run folders RUNS/<scan>/<method>/ instead of running")
+    parser.add_argument("--method", default="ours", help="with --runs: which method's folders")
     args = parser.parse_args()
     out = args.out or args.dataset.parent / f"{args.dataset.name}-runs"
+    if args.runs is not None:
+        out = args.out or args.runs
     scans = find_scans(args.dataset, tuple(args.only) if args.only else None)
     extra = [x for o in args.overrides for x in ("--set", o)]
     print(f"cores: {len(os.sched_getaffinity(0))}; {len(scans)} scans; {time.strftime('%Y-%m-%d')}; overrides: {args.overrides or 'none'}")
     print(f"{'scan':<14} {'obj':>3} {'true object':<16} {'IoU inter':>9} {'IoU vis':>7} {'frames i/v':>11} {'wrong':>5} {'f/s':>6} {'f/cpu-s':>7}")
     rows = []
     for scan in scans:
-        measured = run_scan(scan, out / scan.name, extra)
-        if measured["rc"] != 0:
-            print(f"{scan.name:<14} FAILED: {measured['stderr'].strip().splitlines()[-1:]}")
-            continue
-        r = evaluate(scan, out / scan.name)
+        if args.runs is not None:
+            run_dir = args.runs / scan.name / args.method
+            if not (run_dir / "objects.json").is_file():
+                continue
+        else:
+            run_dir = out / scan.name
+            measured = run_scan(scan, run_dir, extra)
+            if measured["rc"] != 0:
+                print(f"{scan.name:<14} FAILED: {measured['stderr'].strip().splitlines()[-1:]}")
+                continue
+        r = evaluate(scan, run_dir)
         rows.append((scan.name, r))
         for s in r["survivors"]:
             if s["object"] is None:
@@ -170,6 +185,7 @@ def main() -> None:
     if fps:
         print(f"frames/s per object (wall, objects in parallel): median {statistics.median(fps):.0f}, min {min(fps):.0f} (target >= 100)")
         print(f"frames per CPU-second per object (one core): median {statistics.median(cpu):.0f}, min {min(cpu):.0f}")
+    out.mkdir(parents=True, exist_ok=True)
     (out / "tracking-benchmark.json").write_text(json.dumps({n: r for n, r in rows}, indent=2, default=float))
 
 
