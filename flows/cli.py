@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import errno
 import json
 import logging
 import os
@@ -24,22 +23,13 @@ class _HideBadInputTracebacks(logging.Filter):
     """Drop Prefect's log records that carry a bad-input exception: the CLI prints those as one line."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        from storage.errors import ScanInputError
+        from storage.errors import ScanInputError, disk_full
 
         exc = record.exc_info[1] if record.exc_info else None
-        if isinstance(exc, ScanInputError) or _disk_full(exc) is not None:
+        if isinstance(exc, ScanInputError) or disk_full(exc) is not None:
             return False
         message = record.getMessage()
         return not any(s in message for s in ("ScanInputError", "StoreError", "No space left on device"))
-
-
-def _disk_full(exc: BaseException | None) -> OSError | None:
-    """The "no space left on device" error in ``exc``'s chain (zarr and Prefect may wrap it), if any."""
-    while exc is not None:
-        if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
-            return exc
-        exc = exc.__cause__ or exc.__context__
-    return None
 
 
 @app.callback()
@@ -64,7 +54,7 @@ def _run_guarded(fn, *args, **kwargs):
     """Run a flow; bad input and bad configuration become one line on stderr and exit status 2, a full disk
     one line and exit status 1 (what was being written is left incomplete, never marked complete)."""
     from pickscan_tasks.config import ConfigError
-    from storage.errors import ScanInputError
+    from storage.errors import ScanInputError, disk_full
 
     hide = _HideBadInputTracebacks()
     for name in ("prefect", "prefect.flow_runs", "prefect.task_runs"):
@@ -76,7 +66,7 @@ def _run_guarded(fn, *args, **kwargs):
     except (ScanInputError, ConfigError) as exc:
         _fail(str(exc))
     except Exception as exc:
-        full = _disk_full(exc)
+        full = disk_full(exc)
         if full is None:
             raise
         where = f" writing {full.filename}" if full.filename else ""
@@ -175,6 +165,7 @@ def _print_discovery(run_dir: Path, discovery: dict) -> None:
 
 
 def _print_results(results: Path) -> None:
+    """Print results.csv as a table; failed runs (tables written without them) as one line each, exit status 1."""
     rows = _read_csv(results / "results.csv")
     table = Table(title=f"{results}: results.csv, per_object.csv, results.md")
     columns = {"scene": "scene", "method": "method", "false_positives": "FP", "precision": "prec.", "recall": "recall", "mask_iou": "mask IoU", "chamfer_cm": "CD cm", "interaction_tiou": "tIoU", "runtime_s": "run s"}
@@ -183,6 +174,11 @@ def _print_results(results: Path) -> None:
     for r in rows:
         table.add_row(r["scene"], r["method"], *[f"{float(r[c]):.3g}" if r[c] else "–" for c in list(columns)[2:]])
     console.print(table)
+    failed = [r for r in rows if r["level"] == "failed"]
+    for r in failed:
+        err_console.print(f"[red]error:[/red] {r['scene']} / {r['method']}: {r['error']}", highlight=False, soft_wrap=True)
+    if failed:
+        raise typer.Exit(1)
 
 
 def _read_csv(path: Path) -> list[dict]:

@@ -8,7 +8,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from prefect import flow
+from prefect import flow, get_run_logger
 from prefect.artifacts import create_markdown_artifact, create_table_artifact
 from prefect.task_runners import ThreadPoolTaskRunner
 
@@ -16,12 +16,12 @@ from flows.ingest import ingest_flow
 from flows.process_scan import STAGES, _Steps, downstream_steps, process_scan, scene_steps, write_timings
 from pickscan_tasks.config import PickScanConfig, dump_config
 from pickscan_tasks.metrics import mesh_accuracy
-from pickscan_tasks.evaluation import OBJECT_COLUMNS, RESULT_COLUMNS, ChamferFn, mean_row, score_run_task
+from pickscan_tasks.evaluation import OBJECT_COLUMNS, RESULT_COLUMNS, ChamferFn, failed_row, mean_row, score_run_task
 from pickscan_tasks.oracle import STEP as ORACLE_STEP
 from pickscan_tasks.oracle import oracle_seeds_task
 from pickscan_tasks.results_tables import results_markdown, write_csv
 from storage.capture import default_workers
-from storage.errors import ScanInputError
+from storage.errors import ScanInputError, disk_full
 from storage.ground_truth import GroundTruth
 from storage.mesh_io import TexturedMesh
 from storage.store import ScanStore
@@ -140,12 +140,21 @@ def evaluate(dataset: Path, out: Path, methods: tuple[str, ...] = METHODS, confi
             run_dir = out / "runs" / scene / method
             cfg = method_config(method, scan_dir, config)
             started = time.perf_counter()
-            if method == "oracle-mask":
-                run_oracle_mask(scan_dir, run_dir, cfg, until)
-            else:
-                process_scan(scan_dir / "scan.r3d", run_dir, cfg, until)
-            wall_s = time.perf_counter() - started
-            scores = score_run_task(scan_dir / "gt.zarr", run_dir, cfg.evaluation, oracle=method == "oracle-mask", chamfer_m=CHAMFER_M)
+            try:
+                if method == "oracle-mask":
+                    run_oracle_mask(scan_dir, run_dir, cfg, until)
+                else:
+                    process_scan(scan_dir / "scan.r3d", run_dir, cfg, until)
+                wall_s = time.perf_counter() - started
+                scores = score_run_task(scan_dir / "gt.zarr", run_dir, cfg.evaluation, oracle=method == "oracle-mask", chamfer_m=CHAMFER_M)
+            except Exception as exc:
+                if disk_full(exc) is not None:
+                    raise  # every later run would fail the same way
+                # one scan's bad input (or a failure of ours on it) must not cost the rest of the dataset
+                message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+                get_run_logger().error(f"{scene} / {method} failed: {message}")
+                rows.append(failed_row(scene, method, message if isinstance(exc, ScanInputError) else f"{type(exc).__name__}: {message}"))
+                continue
             rows.append({"scene": scene, "method": method, **scores.row, "wall_s": round(wall_s, 3)})
             object_rows += [{"scene": scene, "method": method, **o} for o in scores.objects]
     rows += [mean_row(rows, method) for method in methods]

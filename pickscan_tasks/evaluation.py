@@ -45,7 +45,7 @@ ChamferFn = Callable[[TexturedMesh, TexturedMesh], float]
 #: Columns of ``results.csv``, in order.
 RESULT_COLUMNS = (
     "scene", "method", "level", "true_objects", "true_interactions", "detections", "true_positives", "false_positives",
-    "precision", "recall", "mask_iou", "chamfer_cm", "interaction_tiou", "runtime_s", "wall_s", "frames",
+    "precision", "recall", "mask_iou", "chamfer_cm", "interaction_tiou", "runtime_s", "wall_s", "frames", "error",
 )
 #: Columns of ``per_object.csv``, in order (one row per true handled object, scan and method).
 OBJECT_COLUMNS = ("scene", "method", "object", "name", "interactions", "detection", "mask_iou", "chamfer_cm", "interaction_tiou")
@@ -134,11 +134,24 @@ def nanmean(values: Sequence[float]) -> float:
     return sum(finite) / len(finite) if finite else math.nan
 
 
+#: ``level`` of a row whose run failed (its figures are NaN, ``error`` says why).
+FAILED = "failed"
+
+
+def failed_row(scene: str, method: str, error: str) -> dict:
+    """The ``results.csv`` row of a run that failed: every figure NaN, the one-line ``error``."""
+    return {"scene": scene, "method": method, "level": FAILED, "error": error} | {c: math.nan for c in MEAN_COLUMNS}
+
+
 def mean_row(rows: Sequence[dict], method: str) -> dict:
-    """The ``scene = mean`` row of one method: every :data:`MEAN_COLUMNS` averaged over its scans (NaN skipped)."""
-    mine = [r for r in rows if r["method"] == method]
+    """The ``scene = mean`` row of one method: every :data:`MEAN_COLUMNS` averaged over its scans (NaN skipped),
+    failed runs left out (``error`` counts them)."""
+    mine = [r for r in rows if r["method"] == method and r["level"] != FAILED]
+    failed = sum(r["method"] == method and r["level"] == FAILED for r in rows)
     levels = sorted({r["level"] for r in mine})
-    return {"scene": "mean", "method": method, "level": "+".join(levels)} | {c: nanmean([r[c] for r in mine]) for c in MEAN_COLUMNS}
+    return {"scene": "mean", "method": method, "level": "+".join(levels), "error": f"{failed} failed run(s) left out" if failed else ""} | {
+        c: nanmean([r[c] for r in mine]) for c in MEAN_COLUMNS
+    }
 
 
 def recon_to_truth(object_poses: np.ndarray, true_poses: np.ndarray, frame: int) -> np.ndarray:
@@ -303,6 +316,7 @@ def score_run(truth: GroundTruth, run_dir: Path, params: EvaluationParams, *, or
         "interaction_tiou": math.nan if oracle or not true_spans else float(np.mean(tiou_of_truth)),
         "runtime_s": run_runtime_s(run_dir),
         "frames": truth.num_frames,
+        "error": "",
     }
     return ScanScores(row=row, objects=per_object)
 

@@ -118,7 +118,11 @@ def results_markdown(rows: Sequence[dict], *, dataset: str, methods: Sequence[st
                 else:
                     cells.append(format_value(row[column], style) if row else "–")
             lines.append(f"| {label if i == 0 else ''} | {method} | " + " | ".join(cells) + " |")
-    levels = sorted({r["level"] for r in rows if r["scene"] != "mean"})
+    levels = sorted({r["level"] for r in rows if r["scene"] != "mean" and r["level"] != "failed"})
+    failed = [r for r in rows if r["level"] == "failed"]
+    if failed:
+        lines += ["", "Failed runs, left out of the means (\"–\" in their columns):", ""]
+        lines += [f"- {r['scene']} / {r['method']}: {r['error']}" for r in failed]
     lines += [
         "",
         f"Detections were matched at level(s): {', '.join(levels)} (objects: mask IoU; interactions: temporal IoU; "

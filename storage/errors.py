@@ -6,6 +6,7 @@ one line the command line prints: the file, the frame and what is wrong.
 
 from __future__ import annotations
 
+import errno
 from pathlib import Path
 
 
@@ -30,3 +31,12 @@ class ScanInputError(ValueError):
 
     def __reduce__(self):  # keep the fields when the error crosses a process or Prefect boundary
         return (type(self), (self.file, self.problem, self.frame))
+
+
+def disk_full(exc: BaseException | None) -> OSError | None:
+    """The "no space left on device" error in ``exc``'s chain (zarr and Prefect may wrap it), if any."""
+    while exc is not None:
+        if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None

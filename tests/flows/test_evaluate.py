@@ -228,6 +228,27 @@ def test_eval_of_a_folder_without_scans_is_one_line(prefect_server, tmp_path):
     assert done.returncode == 2 and done.stderr.count("\n") == 1 and "holds no scan folder" in done.stderr
 
 
+def test_a_failing_scan_is_recorded_and_the_evaluation_goes_on(prefect_server, tiny_scan, tmp_path):
+    dataset = tmp_path / "dataset"
+    (dataset / "broken").mkdir(parents=True)
+    (dataset / "tiny").symlink_to(tiny_scan.out)
+    (dataset / "broken" / "scan.r3d").write_bytes(b"not a zip archive")
+    (dataset / "broken" / "gt.zarr").symlink_to(tiny_scan.out / "gt.zarr")
+    results = tmp_path / "results"
+    done = run_cli("eval", dataset, "--out", results, "--methods", "oracle-mask", "--until", "discovery")
+    assert done.returncode == 1, done.stderr
+    errors = [line for line in done.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and errors[0].startswith("error: broken / oracle-mask: ") and "scan.r3d" in errors[0]
+    rows = {r["scene"]: r for r in read_csv(results / "results.csv")}
+    assert list(rows) == ["broken", "tiny", "mean"]
+    assert rows["broken"]["level"] == "failed" and rows["broken"]["error"] == errors[0].removeprefix("error: broken / oracle-mask: ")
+    assert rows["broken"]["runtime_s"] == rows["broken"]["frames"] == ""
+    assert rows["tiny"]["level"] == "oracle" and rows["tiny"]["error"] == "" and float(rows["tiny"]["frames"]) > 0
+    # the mean is over the runs that worked, and says how many were left out
+    assert rows["mean"]["frames"] == rows["tiny"]["frames"] and rows["mean"]["error"] == "1 failed run(s) left out"
+    assert "- broken / oracle-mask: " in (results / "results.md").read_text()
+
+
 def test_benchmark_plan():
     plan = benchmark_plan()
     assert len(plan) == 12 and plan[:3] == [("paper-1", 0), ("paper-1", 1), ("paper-1", 2)] and plan[-3:] == [("lego-grid", 0), ("clutter", 0), ("twice", 0)]
