@@ -458,6 +458,18 @@ def _translation(t: np.ndarray) -> np.ndarray:
     return m
 
 
+def orthonormalised(pose: np.ndarray) -> np.ndarray:
+    """(4,4) ``pose`` with its rotation replaced by the nearest proper rotation (SVD), translation kept.
+
+    Poses chained frame to frame (ICP increments, constant-velocity prediction through ``invert_rigid``, which
+    takes R^T for the inverse) drift off SO(3) a little each frame, and the drift compounds: on paper-2 s0 it
+    reached rotation entries of 7304 after about a thousand frames and scipy refused the matrix."""
+    out = np.array(pose, dtype=np.float64)
+    u, _, vt = np.linalg.svd(out[:3, :3])
+    out[:3, :3] = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))]) @ vt
+    return out
+
+
 def _motion(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     """(translation metres, rotation degrees) of the rigid motion between poses ``a`` and ``b``."""
     d = invert_rigid(a) @ b
@@ -571,7 +583,7 @@ class GeometricTracker:
         step_m, step_deg = _motion(obj_to_cam, res.pose)
         if step_m > p.max_step_m or step_deg > p.max_step_deg:
             return None  # a jump no hand makes between frames: ICP fell into another minimum (a box's flip)
-        return frame.camera @ res.pose
+        return orthonormalised(frame.camera @ res.pose)
 
     def _surface(self, view: _View, model: ObjectModel, obj_to_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Crop pixels whose measured point lies on the model's surface near its silhouette (not arm), and those

@@ -20,6 +20,7 @@ from pickscan_tasks.tracking import (
     image_normals,
     largest_cluster,
     learn_object_colours,
+    orthonormalised,
     render_depth,
 )
 
@@ -437,3 +438,32 @@ def test_a_duplicates_poses_are_reexpressed_in_the_survivors_object_frame():
     out = _reframed(other, own, np.array([3, 4]))
     assert np.allclose(out[:, 0, 3], 1.02)  # the survivor's origin moved with the object
     assert np.isnan(_reframed(other, np.full_like(own, np.nan), np.array([3]))).all()  # no common frame: unknown
+
+
+def test_orthonormalised_poses_survive_constant_velocity_chains():
+    from scipy.spatial.transform import Rotation
+
+    from storage.geometry import invert_rigid
+
+    def pose(rotvec, t):
+        m = np.eye(4)
+        m[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+        m[:3, 3] = t
+        return m
+
+    def chain(fix, frames=300):
+        before, prev = pose([0, 0, 0], [0, 0, 0]), pose([0.01, 0.02, 0.0], [0.001, 0.0, 0.0])
+        prev[:3, :3] *= 1 + 1e-12  # the rounding error of one ICP step
+        for _ in range(frames):
+            before, prev = prev, (orthonormalised if fix else np.asarray)(prev @ invert_rigid(before) @ prev)
+        return np.abs(prev[:3, :3].T @ prev[:3, :3] - np.eye(3)).max()
+
+    assert not chain(fix=False) < 1  # unchecked, the drift compounds (measured: > 1 after 30 frames)
+    assert chain(fix=True) < 1e-12
+    # the nearest rotation of a rotation is itself; a reflection's is a proper rotation; translation is kept
+    r = pose([0.3, -0.2, 0.1], [1.0, 2.0, 3.0])
+    np.testing.assert_allclose(orthonormalised(r), r, atol=1e-12)
+    flipped = r.copy()
+    flipped[:3, 0] *= -1
+    assert np.linalg.det(orthonormalised(flipped)[:3, :3]) == pytest.approx(1.0)
+    np.testing.assert_array_equal(orthonormalised(flipped)[:3, 3], [1.0, 2.0, 3.0])
