@@ -8,7 +8,8 @@ over the frames where either mask is non-empty, a one-to-one matching (scipy's l
 needing IoU >= --min-mask-iou, 0.5 by default), false positives, precision, recall, and chamfer distance (trimesh surface samples, 10 000
 per mesh, Open3D point-to-point ICP within 1 cm from the pose at the detection's best frame, two-way mean
 of nearest-neighbour distances). It prints both figures side by side and exits with status 1 when they
-disagree by more than the tolerances (mask IoU 1e-4; chamfer 5 % or 0.02 cm: different samples).
+disagree by more than the tolerances (precision and recall 1e-5, the csv's 6 digits; mask IoU 1e-4; chamfer
+5 % or 0.02 cm: different samples).
 
     .venv/bin/python benchmarks/recompute_results.py RESULTS DATASET [--min-mask-iou 0.5]
 """
@@ -73,7 +74,9 @@ def chamfer_cm(recon: Path, truth: Path, recon_to_truth: np.ndarray) -> float:
     ref = surface_samples(trimesh.load(str(truth), force="mesh"), 12)
     source, target = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
     source.points, target.points = o3d.utility.Vector3dVector(est), o3d.utility.Vector3dVector(ref)
-    fit = o3d.pipelines.registration.registration_icp(source, target, 0.01, recon_to_truth, o3d.pipelines.registration.TransformationEstimationPointToPoint())
+    # the measure's own definition: point-to-point ICP within 1 cm, up to 50 iterations (Open3D stops at 30 by default)
+    criteria = o3d.pipelines.registration.ICPConvergenceCriteria(relative_fitness=1e-12, relative_rmse=1e-12, max_iteration=50)
+    fit = o3d.pipelines.registration.registration_icp(source, target, 0.01, recon_to_truth, o3d.pipelines.registration.TransformationEstimationPointToPoint(), criteria)
     moved = est @ fit.transformation[:3, :3].T + fit.transformation[:3, 3]
     d1, _ = cKDTree(ref).query(moved)
     d2, _ = cKDTree(moved).query(ref)
@@ -149,7 +152,7 @@ def main() -> None:
         oracle = r["level"] == "oracle"
         checks = [("mask_iou", 1e-4, 1e-4), ("chamfer_cm", 0.05, 0.02)]
         if not oracle:
-            checks = [("detections", 0, 0), ("false_positives", 0, 0), ("precision", 0, 1e-9), ("recall", 0, 1e-9), *checks]
+            checks = [("detections", 0, 0), ("false_positives", 0, 0), ("precision", 0, 1e-5), ("recall", 0, 1e-5), *checks]  # csv: 6 digits
         for name, rel, abs_ in checks:
             ok = close(row[name], number(r[name]), rel, abs_)
             bad += not ok
