@@ -349,26 +349,33 @@ def test_the_outline_without_depth_is_taken_back_by_colour():
     assert depth_only[resting].max() < 0.9  # the outline missed
 
 
+def _hand_right_of(obj: np.ndarray) -> np.ndarray:
+    """A 5-pixel-wide hand touching the right side of the object's silhouette, over its rows."""
+    hand = np.zeros_like(obj)
+    if obj.any():
+        right = np.flatnonzero(obj.any(axis=0)).max()
+        hand[obj.any(axis=1), right + 1 : right + 6] = True
+    return hand
+
+
+def _paint_hand(f: Frame, hand: np.ndarray) -> Frame:
+    """The hand in the frame: skin-coloured, 10 cm in front of the object, in the arm mask."""
+    f.depth[hand] = OBJECT_Z - 0.1
+    f.rgb[hand] = (224, 172, 140)
+    f.arm[hand] = True
+    return f
+
+
 class _HandBesideScene(_Scene):
     """Before the interaction a hand (skin-coloured, 10 cm in front of the object) stands right of the
     object, touching its silhouette."""
 
     def hand(self, t: int) -> np.ndarray:
         obj = self.truth(t)
-        if t >= START or not obj.any():
-            return np.zeros_like(obj)
-        right = np.flatnonzero(obj.any(axis=0)).max()
-        hand = np.zeros_like(obj)
-        hand[obj.any(axis=1), right + 1 : right + 6] = True
-        return hand
+        return np.zeros_like(obj) if t >= START else _hand_right_of(obj)
 
     def frame(self, t: int) -> Frame:
-        f = super().frame(t)
-        hand = self.hand(t)
-        f.depth[hand] = OBJECT_Z - 0.1
-        f.rgb[hand] = (224, 172, 140)
-        f.arm[hand] = True
-        return f
+        return _paint_hand(super().frame(t), self.hand(t))
 
 
 def test_the_mask_reaches_the_hand_it_touches():
@@ -397,20 +404,12 @@ class _PushedScene(_Scene):
 
     def hand(self, t: int) -> np.ndarray:
         obj = self.truth(t)
-        hand = np.zeros_like(obj)
-        if START <= t <= END:
-            right = np.flatnonzero(obj.any(axis=0)).max()
-            hand[obj.any(axis=1), right + 1 : right + 6] = True
-        return hand
+        return _hand_right_of(obj) if START <= t <= END else np.zeros_like(obj)
 
     def frame(self, t: int) -> Frame:
         f = super().frame(t)
-        obj, hand = self.truth(t), self.hand(t)
-        f.depth[obj] = self.depth_of_object(t)
-        f.depth[hand] = OBJECT_Z - 0.1
-        f.rgb[hand] = (224, 172, 140)
-        f.arm[hand] = True
-        return f
+        f.depth[self.truth(t)] = self.depth_of_object(t)
+        return _paint_hand(f, self.hand(t))
 
 
 def test_a_detected_span_starting_late_keeps_the_object_in_the_hand():
