@@ -146,8 +146,8 @@ def main() -> None:
     bad = 0
     for r in rows:
         run = args.results / "runs" / r["scene"] / r["method"]
-        if not (run / "objects.json").is_file():
-            continue
+        if r["level"] == "failed" or not (run / "objects.json").is_file():
+            continue  # a failed run has no figures to check
         row, per_object = recompute(run, args.dataset / r["scene"], args.min_mask_iou)
         oracle = r["level"] == "oracle"
         checks = [("mask_iou", 1e-4, 1e-4), ("chamfer_cm", 0.05, 0.02)]

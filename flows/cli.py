@@ -174,7 +174,9 @@ def _print_results(results: Path) -> None:
     for r in rows:
         table.add_row(r["scene"], r["method"], *[f"{float(r[c]):.3g}" if r[c] else "–" for c in list(columns)[2:]])
     console.print(table)
-    failed = [r for r in rows if r["level"] == "failed"]
+    from pickscan_tasks.evaluation import FAILED
+
+    failed = [r for r in rows if r["level"] == FAILED]
     for r in failed:
         err_console.print(f"[red]error:[/red] {r['scene']} / {r['method']}: {r['error']}", highlight=False, soft_wrap=True)
     if failed:

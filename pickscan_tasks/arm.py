@@ -319,15 +319,16 @@ def later_arm_colours(regions: list[np.ndarray], first: ColourModel, scene_rgb: 
     """
     size = first.log_odds.size
     scene_share = np.bincount(colour_bins(scene_rgb, first.bins).ravel(), minlength=size) / max(len(scene_rgb), 1)
-    per_frame = [colour_bins(r, first.bins) for r in regions if len(r)]
-    if not per_frame:
+    regions = [r for r in regions if len(r)]
+    if not regions:
         return np.zeros((0, 3), np.uint8)
+    per_frame = [colour_bins(r, first.bins) for r in regions]
     presence = np.zeros(size)
     for b in per_frame:
         presence += np.bincount(b, minlength=size) >= RECURRING_BIN_SHARE * len(b)
     recurring = presence >= RECURRING_FRAME_SHARE * len(per_frame)
     b = np.concatenate(per_frame)
-    return np.concatenate([r for r in regions if len(r)])[(first.log_odds[b] >= 0) | (scene_share[b] < NOVEL_SCENE_PROBABILITY) | recurring[b]]
+    return np.concatenate(regions)[(first.log_odds[b] >= 0) | (scene_share[b] < NOVEL_SCENE_PROBABILITY) | recurring[b]]
 
 
 @dataclass

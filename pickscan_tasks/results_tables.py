@@ -17,6 +17,8 @@ from collections.abc import Sequence
 from datetime import datetime, timezone
 from pathlib import Path
 
+from pickscan_tasks.evaluation import FAILED
+
 #: Measures of results.md: (column of results.csv, row label, how a value is shown).
 MEASURES = (
     ("chamfer_cm", "mean chamfer distance (cm)", "{:.2f}"),
@@ -118,8 +120,8 @@ def results_markdown(rows: Sequence[dict], *, dataset: str, methods: Sequence[st
                 else:
                     cells.append(format_value(row[column], style) if row else "–")
             lines.append(f"| {label if i == 0 else ''} | {method} | " + " | ".join(cells) + " |")
-    levels = sorted({r["level"] for r in rows if r["scene"] != "mean" and r["level"] != "failed"})
-    failed = [r for r in rows if r["level"] == "failed"]
+    levels = sorted({r["level"] for r in rows if r["scene"] != "mean" and r["level"] != FAILED})
+    failed = [r for r in rows if r["level"] == FAILED]
     if failed:
         lines += ["", "Failed runs, left out of the means (\"–\" in their columns):", ""]
         lines += [f"- {r['scene']} / {r['method']}: {r['error']}" for r in failed]
