@@ -364,6 +364,23 @@ class TrackingParams(Section):
     arm_dilation_px: int = Field(2, ge=0)
     """The arm mask grows by this many pixels before it is excluded (its fringe of mixed pixels)."""
 
+    extend_s: float = Field(10.0, ge=0)
+    """The in-hand track goes on for up to this many seconds beyond the detected interaction, in both
+    directions, for as long as ICP keeps finding the object off the initial scene: the detected span can start
+    after the lift and end before the put-down (paper-1 s0's brick: 52 frames late, 145 frames early), and
+    the resting places are searched around where the track ends. Backwards it stops where the object meets its
+    initial place (no longer off the scene); forwards where it comes to rest (``still_s``). 0: no extension."""
+
+    still_s: float = Field(0.5, gt=0)
+    """The extension stops once the object has moved less than ``still_m`` and turned less than ``still_deg``
+    over this many seconds: it rests (a hand holding it still still turns it: paper-1 s0's brick)."""
+
+    still_m: float = Field(0.003, gt=0)
+    """Metres; see ``still_s`` (the depth noise of a tracked pose is about a millimetre)."""
+
+    still_deg: float = Field(2.0, gt=0)
+    """Degrees; see ``still_s``."""
+
     centre_frames: int = Field(5, ge=1)
     """Frames of candidate points that locate the object at its interaction's start (and end)."""
 
@@ -382,6 +399,40 @@ class TrackingParams(Section):
 
     place_margin_m: float = Field(0.03, ge=0)
     """A resting place holds points within the model's radius plus this of the object's centre."""
+
+    place_search_m: float = Field(0.15, ge=0)
+    """The resting places are searched this much farther out than the model's radius (plus ``place_margin_m``)
+    from where the track or the candidates leave the object: a track that fails in the hand before the span's
+    ends leaves it lifted or carried some centimetres from its place (paper-1 s0's brick: 7-13 cm). Only
+    points that vanish with the interaction (before it) or arrive with it (after it) qualify, so the wider
+    search does not take in neighbours."""
+
+    place_table_m: float = Field(0.015, ge=0)
+    """Resting places hold no points within this of the table's plane (the initial cloud's ``table_plane``): an
+    object stands on the table, and the table around it is seen through now and then at grazing angles (paper-1
+    s0: 555 table points "vanished" with the brick, linked to it). At 1 cm a ring of table voxels 1.0-1.3 cm
+    above the plane stayed round paper-3 s0's pudding box and its masks took in the table (resting IoU 0.51;
+    0.95 at 1.5 cm)."""
+
+    arrive_s: float = Field(4.0, gt=0)
+    """The place after the interaction is made of points that no frame sees empty (through them) later than
+    this many seconds after the track's end before they are first seen on (the put-down; the detected end can
+    be seconds early or late: paper-1 s0's brick 2.4 s early, its mug 2.8 s late, and the next object was
+    lifted 6 s after the mug's detected end) and never seen before the interaction: not an object put down
+    later beside it, nor one resting there already..."""
+
+    stay_fraction: float = Field(0.5, ge=0, le=1)
+    """...and on in at least this fraction of the window's frames that see onto or through them: the object
+    stays where it was put (an object held up by the next interaction passes through and is gone again)."""
+
+    return_fraction: float = Field(0.5, ge=0, le=1)
+    """The object was put back where it stood when this fraction of its place before the interaction is seen on
+    again after it (each point in ``stay_fraction`` of its views); the place after is then that place."""
+
+    arrive_search_m: float = Field(0.4, ge=0)
+    """The place after the interaction is searched this much farther out than the model's radius: only points
+    that arrive with the put-down qualify, and the hand can carry the object a long way after a track lost in
+    the hand or an early detected end (paper-1 s0's brick: 0.15 finds 63 of its ~250 points, 0.5 all)."""
 
     place_voxel_m: float = Field(0.006, gt=0)
     """Voxel of a resting place's points (noise of 2-3 mm spreads a surface over neighbouring voxels)."""
@@ -404,6 +455,11 @@ class TrackingParams(Section):
     """...and in at least this fraction of the frames that see through or onto it from the first frame that
     sees through it on (a point of the table is seen through now and then, an empty place stays empty; twice
     s0: the neighbouring brick's points fell in the mug's place at 0.2 of all frames)."""
+
+    flicker_fraction: float = Field(0.2, ge=0, le=1)
+    """A point of the place before the interaction that the frames before it see through in more than this
+    fraction of their views is a neighbour's outline, not the object (clutter s0: the cracker box and soup
+    can beside the brick "vanished" with it)."""
 
     place_match_m: float = Field(0.015, gt=0)
     """The tracked pose at the interaction's start (end) holds before (after) it when the resting place's

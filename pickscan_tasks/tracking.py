@@ -10,9 +10,15 @@ The object is rigid, the camera poses are known and the object only moves while 
   object's pose is tracked frame to frame by projective point-to-plane ICP of the model's visible points
   against the depth (arm pixels excluded), predicted with constant velocity; each frame's candidate mask near
   the predicted silhouette adds points to the model, so it covers the sides the hand turns into view;
-* **rest**: outside the interaction the pose is held, and re-tracked only while the arm touches the object's
-  silhouette and ICP finds it moved by more than a dead band (the object handled again); the object put down
-  elsewhere thus rests at its new place;
+* **rest**: outside the tracked span the first (last) tracked pose is held where the resting place before
+  (after) it matches the model placed there, and unknown otherwise; a later handling of the same object is its
+  own detection, merged by non-maximum suppression;
+* **extension and resting places**: the in-hand track goes on past the detected span while ICP finds the
+  object off the initial scene, until it rests (the detected span can start after the lift and end before the
+  put-down). Where the object rested before is learnt from the frames before the span: points near where the
+  track starts, last seen on and steady there, that the span's frames see through (vanished). Where it rests
+  after: its old place if that is seen on again (put back), else the points off the initial scene, near where
+  the track ends, that appear within seconds of it where the frames before saw room, and stay;
 * **mask**: per frame the final model is rendered at the pose (a z-buffer of its points); a pixel is the
   object's when its measured 3D point lies on the model's surface (within ``surface_tolerance_m``) near the
   silhouette and is not arm. Pixels where the depth lies behind the rendered surface are evidence that the
@@ -45,7 +51,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from pickscan_tasks.arm import ColourModel
-from pickscan_tasks.candidates import fingertip_mask
+from pickscan_tasks.candidates import fingertip_mask, on_plane
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
@@ -104,6 +110,8 @@ class VideoSource:
         self.chunk = store.chunk_frames
         self.cameras = np.asarray(store.root["poses"]["refined"][...])
         self.fps = store.fps
+        plane = store.root["initial_cloud"].attrs.get("table_plane")
+        self.table_plane = None if plane is None else np.asarray(plane, np.float64)  # (4,) or None: no table found
         self._arrays = {"depth": store.input["depth"], "rgb": store.input["rgb"], "arm": store.root["arm"]["mask"], "candidate": store.root["candidates"]["mask"], "distance": store.root["moving"]["distance"]}
         self._cache: dict[str, tuple[int, np.ndarray]] = {}
 
@@ -691,6 +699,33 @@ class GeometricTracker:
                 model.rebuild()
         model.rebuild()
 
+    def _extend(self, video: VideoSource, model: ObjectModel, frames: range, poses: np.ndarray) -> int | None:
+        """Go on tracking through ``frames`` (beyond the interaction, either direction) from the pose of the frame
+        before the first, with constant velocity and without growing the model, up to the first frame where
+        the fit fails or the object has come to rest (moved less than ``still_m`` and turned less than
+        ``still_deg`` over ``still_s``); the last
+        frame tracked (None if none). Stopping at rest leaves the windows that learn the resting places to
+        the views of the object at rest."""
+        p = self.params
+        step = frames.step
+        still = max(1, int(round(p.still_s * video.fps)))
+        prev = poses[frames.start - step]
+        before = poses[frames.start - 2 * step] if 0 <= frames.start - 2 * step < len(poses) else np.full((4, 4), np.nan)
+        last = None
+        for i, t in enumerate(frames):
+            frame = video.frame(t)
+            predicted = prev if not np.isfinite(before[0, 0]) else prev @ invert_rigid(before) @ prev
+            pose = self._fit(video, frame, model, predicted)
+            if pose is None:
+                break
+            poses[t] = pose
+            before, prev, last = prev, pose, t
+            if i >= still:
+                moved_m, turned_deg = _motion(poses[t - still * step], pose)
+                if moved_m < p.still_m and turned_deg < p.still_deg:
+                    break
+        return last
+
     def _candidate_centre(self, video: VideoSource, frames: range) -> np.ndarray | None:
         """World centroid of the candidate points of the first frames of ``frames`` that have any."""
         found = []
@@ -704,8 +739,8 @@ class GeometricTracker:
         return np.concatenate(found).mean(axis=0) if found else None
 
     def _place(self, video: VideoSource, frames: range, centre: np.ndarray, radius: float, off_scene: bool) -> ObjectModel:
-        """World points seen in ``frames`` (not arm) within ``radius`` of ``centre``, on voxels seen in at least
-        ``place_min_views`` frames; with ``off_scene`` only points off the initial scene."""
+        """World points seen in ``frames`` (not arm, not the table) within ``radius`` of ``centre``, on voxels seen
+        in at least ``place_min_views`` frames; with ``off_scene`` only points off the initial scene."""
         p = self.params
         place = ObjectModel(p.place_voxel_m, p.place_min_views)
         for t in frames:
@@ -716,6 +751,8 @@ class GeometricTracker:
                 sel = ~_dilate(f.arm, p.arm_dilation_px) & (np.linalg.norm(pts @ R.T.astype(np.float32) + (t_ - centre).astype(np.float32), axis=-1) <= radius)
             if off_scene:
                 sel &= np.asarray(f.distance, np.float32) >= self.rho_m
+            if video.table_plane is not None:
+                sel &= ~on_plane(pts @ R.T.astype(np.float32) + t_.astype(np.float32), video.table_plane, p.place_table_m)
             normals = image_normals(pts, sel)
             sel &= _facing(pts, normals, p.min_facing_cos)
             place.add(pts[sel].astype(np.float64) @ R.T + t_, normals[sel].astype(np.float64) @ R.T)
@@ -736,16 +773,13 @@ class GeometricTracker:
         best = max(pieces, key=len, default=None)
         return best if best is not None and len(best) else None
 
-    def _vanished(self, video: VideoSource, place: ObjectModel, frames: range) -> ObjectModel:
-        """The points of ``place`` that ``frames`` (in time order) see through (depth behind them) often enough
-        once they were first seen through: where the object stood before the hand took it away. The place
-        stays empty once the object has left it, while the table around it is seen on, and through only now
-        and then (where the depth jumps at a grazing angle or the camera pose is off by a pixel); counting from
-        the first time a point is seen through lets an object that leaves its place late still vanish."""
+    def _states(self, video: VideoSource, place: ObjectModel, frames: range) -> np.ndarray:
+        """(len(frames), N) int8: how each frame sees each of the place's N world points: 1 on it (depth within
+        ``surface_tolerance_m``), -1 through it (depth more than ``vanish_margin_m`` behind), 0 neither (out of
+        view, behind the arm, no depth, or something in front)."""
         p = self.params
-        through = np.zeros(len(place), np.int64)
-        on_after = np.zeros(len(place), np.int64)
-        for t in frames:
+        out = np.zeros((len(frames), len(place)), np.int8)
+        for i, t in enumerate(frames):
             f = video.frame(t)
             w2c = invert_rigid(f.camera)
             cam = place.points @ w2c[:3, :3].T + w2c[:3, 3]
@@ -753,13 +787,87 @@ class GeometricTracker:
             ok &= ~f.arm[v, u]
             d = f.depth[v, u].astype(np.float64)
             with np.errstate(invalid="ignore"):
-                through += ok & (d > cam[:, 2] + p.vanish_margin_m)
-                on_after += ok & (through > 0) & (np.abs(d - cam[:, 2]) <= p.surface_tolerance_m)
-        keep = (through >= p.vanish_min_frames) & (through >= p.vanish_fraction * (through + on_after))
-        gone = ObjectModel(place.voxel, 1)
-        gone.add(place.points[keep], place.normals[keep])
-        gone.rebuild()
-        return gone
+                out[i] = np.where(ok & (d > cam[:, 2] + p.vanish_margin_m), -1, np.where(ok & (np.abs(d - cam[:, 2]) <= p.surface_tolerance_m), 1, 0))
+        return out
+
+    def _vanished(self, states: np.ndarray) -> np.ndarray:
+        """(N,) bool: the points that the frames of ``states`` (time order, :meth:`_states`) see through often
+        enough once they were first seen through: where the object stood before the hand took it away. The place
+        stays empty once the object has left it, while the table around it is seen on, and through only now
+        and then (where the depth jumps at a grazing angle or the camera pose is off by a pixel); counting from
+        the first time a point is seen through lets an object that leaves its place late still vanish."""
+        p = self.params
+        through = (states == -1).sum(axis=0)
+        on_after = ((states == 1) & (np.cumsum(states == -1, axis=0) > 0)).sum(axis=0)
+        return (through >= p.vanish_min_frames) & (through >= p.vanish_fraction * (through + on_after))
+
+    def _still_there(self, states: np.ndarray) -> np.ndarray:
+        """(N,) bool: the last frame of ``states`` (time order, the window before the interaction) that sees the
+        point at all sees it on the surface (an object taken earlier from beside it left a place last seen
+        through), and at most ``flicker_fraction`` of the frames that see it see through it (the outline of a
+        neighbour, where the depth steps to the background behind it and a pixel of pose error sees past it)."""
+        seen = states != 0
+        last = len(states) - 1 - np.argmax(seen[::-1], axis=0)
+        through = (states == -1).sum(axis=0)
+        steady = through <= self.params.flicker_fraction * seen.sum(axis=0)
+        return seen.any(axis=0) & (states[last, np.arange(states.shape[1])] == 1) & steady
+
+    def _arrived(self, states_after: np.ndarray, states_before: np.ndarray, within: int) -> np.ndarray:
+        """(N,) bool: points of the window after the interaction (``states_after``, time order) that are seen
+        on there, not seen through after its first ``within`` frames before they are first seen on, on in at
+        least ``stay_fraction`` of the frames that see onto or through them, and seen through but never on
+        before the interaction (``states_before``): the object put down at the interaction's end where there
+        was room before. Not an object that rested there already (moved earlier) or arrived later (put down, or
+        held up, by a later interaction: the place is seen empty first), nor scenery first seen after the
+        interaction (off the initial scene, never seen before)."""
+        on, through = states_after == 1, states_after == -1
+        first_on = np.where(on.any(axis=0), np.argmax(on, axis=0), len(on))
+        frame = np.arange(len(states_after))[:, None]
+        empty_late = (through & (frame >= within) & (frame < first_on)).any(axis=0)
+        stays = on.sum(axis=0) >= self.params.stay_fraction * (on | through).sum(axis=0)
+        return on.any(axis=0) & ~empty_late & stays & (states_before == -1).any(axis=0) & ~(states_before == 1).any(axis=0)
+
+    def _place_before(self, video: VideoSource, centres: list, frames: range, during: range, reach: float) -> ObjectModel | None:
+        """Where the object rested before the interaction: points within ``reach`` of each of ``centres`` (world,
+        None = unknown) seen in ``frames`` (before the interaction), still there at the end of them
+        (:meth:`_still_there`) and vanishing in ``during`` (:meth:`_vanished`); the largest piece over the centres."""
+        places = []
+        for c in centres:
+            if c is not None:
+                place = self._place(video, frames, c, reach, off_scene=False)
+                places.append(self._subset(place, self._still_there(self._states(video, place, frames)) & self._vanished(self._states(video, place, during))))
+        return self._largest(places)
+
+    def _place_after(self, video: VideoSource, centres: list, frames: range, frames_before: range, reach: float) -> ObjectModel | None:
+        """Where the object rests after the interaction, put down off the initial scene: points within ``reach``
+        of each of ``centres`` seen in ``frames`` (after the interaction) that arrived with it (:meth:`_arrived`,
+        against ``frames_before``); the largest piece over the centres."""
+        within = int(np.ceil(self.params.arrive_s * video.fps / max(frames.step, 1)))
+        places = []
+        for c in centres:
+            if c is not None:
+                place = self._place(video, frames, c, reach, off_scene=True)
+                places.append(self._subset(place, self._arrived(self._states(video, place, frames), self._states(video, place, frames_before), within)))
+        return self._largest(places)
+
+    def _returned(self, video: VideoSource, before: ObjectModel | None, frames: range) -> ObjectModel | None:
+        """The place before the interaction when the object was put back there: its points on in at least
+        ``stay_fraction`` of the views of ``frames`` (the window after) that see onto or through them, if they
+        are at least ``return_fraction`` of the place; else None. A place put back is part of the initial scene
+        again, so the search for points that arrive off it finds nothing (paper-2 puts every object back)."""
+        if before is None or not len(before):
+            return None
+        states = self._states(video, before, frames)
+        on, through = states == 1, states == -1
+        back = on.any(axis=0) & (on.sum(axis=0) >= self.params.stay_fraction * (on | through).sum(axis=0))
+        return self._subset(before, back) if back.sum() >= self.params.return_fraction * len(before) else None
+
+    @staticmethod
+    def _subset(place: ObjectModel, keep: np.ndarray) -> ObjectModel:
+        out = ObjectModel(place.voxel, 1)
+        out.add(place.points[keep], place.normals[keep])
+        out.rebuild()
+        return out
 
     def _with_candidate(self, frame: Frame, mask: np.ndarray | None) -> np.ndarray | None:
         """An interaction frame's mask: the candidate (the moving blob at the fingertips, arm removed), joined
@@ -817,6 +925,7 @@ class GeometricTracker:
         best = video.frame(seed.best_frame)
         colours = learn_object_colours(best.rgb, seed.mask, _dilate(best.arm, p.arm_dilation_px), (p.colour_gap_px, p.colour_surround_px), p.colour_bins)
         before = after = None
+        span = (seed.start, seed.end)  # the frames tracked in the hand: the interaction and its extensions
         if origin is not None and len(model):
             b = seed.best_frame
             poses[b] = _translation(origin)
@@ -829,16 +938,23 @@ class GeometricTracker:
             guard = int(round(p.place_guard_s * video.fps))
             stride = max(1, int(round(video.fps / p.place_fps)))
             known = np.flatnonzero(np.isfinite(poses[seed.start : seed.end + 1, 0, 0])) + seed.start
-            # where the object is at the interaction's ends: the candidates there, or the tracked pose
-            starts = [self._candidate_centre(video, range(seed.start, seed.end + 1)), poses[known[0], :3, 3] if known.size else None]
-            ends = [self._candidate_centre(video, range(seed.end, seed.start - 1, -1)), poses[known[-1], :3, 3] if known.size else None]
-            lo = max(0, seed.start - guard - window)
-            sampled = range(lo, max(lo, seed.start - guard), stride)
-            during = range(seed.start + guard, seed.end + 1, stride)
-            before = self._largest(self._vanished(video, self._place(video, sampled, c, radius, off_scene=False), during) for c in starts if c is not None)
-            if seed.end + guard < T:
-                sampled = range(seed.end + guard, min(T, seed.end + guard + window), stride)
-                after = self._largest(self._place(video, sampled, c, radius, off_scene=True) for c in ends if c is not None)
+            if known.size and p.extend_s > 0:
+                extension = int(round(p.extend_s * video.fps))
+                first = self._extend(video, model, range(known[0] - 1, max(0, seed.start - extension) - 1, -1), poses)
+                last = self._extend(video, model, range(known[-1] + 1, min(T, seed.end + extension + 1)), poses)
+                span = (min(seed.start, first if first is not None else seed.start), max(seed.end, last if last is not None else seed.end))
+                known = np.flatnonzero(np.isfinite(poses[span[0] : span[1] + 1, 0, 0])) + span[0]
+            # where the object is at the tracked span's ends: the tracked pose, or the candidates there
+            starts = [poses[known[0], :3, 3] if known.size else None, self._candidate_centre(video, range(seed.start, seed.end + 1))]
+            ends = [poses[known[-1], :3, 3] if known.size else None, self._candidate_centre(video, range(seed.end, seed.start - 1, -1))]
+            lo = max(0, span[0] - guard - window)
+            sampled_before = range(lo, max(lo, span[0] - guard), stride)
+            before = self._place_before(video, starts, sampled_before, range(span[0] + guard, span[1] + 1, stride), radius + p.place_search_m)
+            if span[1] + guard < T:
+                sampled_after = range(span[1] + guard, min(T, span[1] + guard + window), stride)
+                after = self._returned(video, before, sampled_after)
+                if after is None:
+                    after = self._place_after(video, ends, sampled_after, sampled_before, radius + p.arrive_search_m)
         masked = 0
         margin = p.held_margin_s * video.fps
         for a in range(0, T, video.chunk):
@@ -860,6 +976,13 @@ class GeometricTracker:
                         # the put-down, so the object may still (already) rest in its place; the place's mask is
                         # empty when the depth sees through it
                         mask = self._rest_mask(video, frame, before if t < seed.best_frame else after)[0]
+                elif span[0] <= t <= span[1] and np.isfinite(poses[t, 0, 0]):
+                    # the track's extension beyond the detected span: the object off its places, still tracked
+                    mask, gone = self._mask(video, frame, model, poses[t])
+                    if gone:
+                        poses[t] = np.nan
+                    if mask is None:
+                        mask = self._rest_mask(video, frame, before if t < seed.start else after)[0]
                 else:
                     mask, gone = self._rest_mask(video, frame, before if t < seed.start else after)
                     if gone and colours is not None and min(abs(t - seed.start), abs(t - seed.end)) <= margin:
@@ -875,20 +998,20 @@ class GeometricTracker:
                     out[t - a] = mask
                     masked += 1
             write_masks(a, out)
-        self._rest_poses(model, poses, seed, before, after)
+        self._rest_poses(model, poses, span, before, after)
         seconds, cpu = time.perf_counter() - started, time.thread_time() - cpu_started
         self.stats.update(frames=T, seconds=round(seconds, 3), frames_per_s=round(T / max(seconds, 1e-9), 1), cpu_s=round(cpu, 3),
                           frames_per_cpu_s=round(T / max(cpu, 1e-9), 1), model_points=len(model), mask_frames=masked,
-                          before_points=len(before) if before is not None else 0, after_points=len(after) if after is not None else 0)
+                          span=[int(span[0]), int(span[1])], before_points=len(before) if before is not None else 0, after_points=len(after) if after is not None else 0)
         return poses
 
-    def _rest_poses(self, model: ObjectModel, poses: np.ndarray, seed: TrackSeed, before: ObjectModel | None, after: ObjectModel | None) -> None:
-        """Poses outside the interaction: the first (last) tracked pose, held, where the model placed there
-        covers the place the object was found at before (after) the interaction; unknown otherwise."""
-        known = np.flatnonzero(np.isfinite(poses[seed.start : seed.end + 1, 0, 0])) + seed.start
+    def _rest_poses(self, model: ObjectModel, poses: np.ndarray, span: tuple[int, int], before: ObjectModel | None, after: ObjectModel | None) -> None:
+        """Poses outside the tracked ``span`` (first, last frame): the first (last) tracked pose, held, where the
+        model placed there covers the place the object was found at before (after) the span; unknown otherwise."""
+        known = np.flatnonzero(np.isfinite(poses[span[0] : span[1] + 1, 0, 0])) + span[0]
         if not known.size:
             return
-        for pose, place, frames in ((poses[known[0]], before, slice(0, seed.start)), (poses[known[-1]], after, slice(seed.end + 1, None))):
+        for pose, place, frames in ((poses[known[0]], before, slice(0, span[0])), (poses[known[-1]], after, slice(span[1] + 1, None))):
             if place is None or not len(place) or model.tree is None:
                 continue
             obj = (place.points - pose[:3, 3]) @ pose[:3, :3]  # world -> object frame

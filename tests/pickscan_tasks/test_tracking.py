@@ -182,6 +182,63 @@ def test_held_by_colour_is_the_moved_object_coloured_piece_at_the_hand():
     assert not held_by_colour(rgb, moved, arm, hand, colours, reach_px=1, min_log_odds=0.5).any()
 
 
+# ------------------------------------------------------------------ resting places from per-point view states
+# states: rows are frames in time order, columns points; 1 seen on the point, -1 seen through it, 0 not seen
+
+
+def _tracker(**overrides) -> GeometricTracker:
+    return GeometricTracker(TrackingParams(**overrides), rho_m=0.02)
+
+
+def test_vanished_points_are_seen_through_from_the_first_time_they_are():
+    states = np.array([
+        [1, 1, 1, -1],
+        [-1, 1, -1, 0],
+        [-1, 1, 1, 1],
+        [-1, -1, 1, 1],
+    ], np.int8)
+    # 0: through 3 of 3 from frame 1; 1: through once; 2: through 1 of 3 (then on twice); 3: through 1 of 3
+    assert _tracker(vanish_min_frames=2, vanish_fraction=0.5)._vanished(states).tolist() == [True, False, False, False]
+    assert _tracker(vanish_min_frames=1, vanish_fraction=0.3)._vanished(states).tolist() == [True, True, True, True]
+
+
+def test_still_there_needs_the_last_view_on_and_no_flicker():
+    states = np.array([
+        [1, 1, 1, 0, 1],
+        [1, -1, 1, 0, -1],
+        [1, 0, -1, 0, 1],
+        [0, 0, 1, 0, 1],
+        [1, 0, 0, 0, 1],
+    ], np.int8)
+    # 0: steady on; 1: last seen through (taken earlier); 2: on at its last view, through 1 of 4 views;
+    # 3: never seen; 4: on at its last view, through 1 of 5 views
+    assert _tracker(flicker_fraction=0.2)._still_there(states).tolist() == [True, False, False, False, True]
+    assert _tracker(flicker_fraction=0.25)._still_there(states).tolist() == [True, False, True, False, True]
+
+
+def test_arrived_points_are_new_with_the_put_down_and_stay():
+    after = np.array([
+        [-1, 1, -1, 1, 1, 0],
+        [-1, 1, -1, 1, -1, 1],
+        [1, 1, -1, 1, -1, 1],
+        [1, 1, 1, 1, -1, 1],
+        [1, 1, 1, 1, -1, 1],
+    ], np.int8)
+    before = np.array([
+        [-1, -1, -1, 1, -1, 0],
+        [0, -1, -1, 0, -1, 0],
+    ], np.int8)
+    # 0: empty in frames 0-1 (within 2), then on: the put-down; 1: on from the start, room before: arrived;
+    # 2: still empty at frame 2, after the first 2 frames: a later arrival; 3: on before too: rested there
+    # already; 4: on once, then gone (passed through); 5: never seen before: scenery, not a put-down
+    assert _tracker(stay_fraction=0.5)._arrived(after, before, within=2).tolist() == [True, True, False, False, False, False]
+    # seen empty in frame 1, past a 1-frame allowance: 0 arrives too late; with 4 frames 2 arrives in time,
+    # but stays in only 2 of its 5 views
+    assert _tracker(stay_fraction=0.5)._arrived(after, before, within=1).tolist() == [False, True, False, False, False, False]
+    assert _tracker(stay_fraction=0.5)._arrived(after, before, within=4).tolist() == [True, True, False, False, False, False]
+    assert _tracker(stay_fraction=0.4)._arrived(after, before, within=4).tolist() == [True, True, True, False, False, False]
+
+
 def test_responsible_interaction_is_the_first_not_yet_ended():
     members = [{"id": 4, "start": 10, "end": 20}, {"id": 7, "start": 50, "end": 60}]
     assert _responsible(members, np.array([0, 20, 21, 60, 99])).tolist() == [0, 0, 1, 1, 1]
@@ -213,6 +270,7 @@ class _Scene:
     its first place."""
 
     K, num_frames, h, w, chunk, fps = K, T, H, W, 16, FPS
+    table_plane = None  # no table under the wall scene
 
     def __init__(self) -> None:
         self.cameras = np.stack([_camera(t) for t in range(T)])
@@ -419,8 +477,14 @@ def test_a_detected_span_starting_late_keeps_the_object_in_the_hand():
     late = [START + 3, START + 4, START + 5]
     _, iou = _track(scene, seed, TrackingParams(place_window_s=1.0))
     assert iou[late].min() >= 0.9  # measured 1.00
-    _, no_margin = _track(scene, seed, TrackingParams(place_window_s=1.0, held_margin_s=0.0))
-    assert no_margin[late].max() < 0.5  # empty: the place is seen through
+    # the in-hand track's extension past the detected start alone finds it (measured 1.00) ...
+    _, extended = _track(scene, seed, TrackingParams(place_window_s=1.0, held_margin_s=0.0))
+    assert extended[late].min() >= 0.9
+    # ... as does the held colour margin alone; with neither the place is seen through and the mask is empty
+    _, held = _track(scene, seed, TrackingParams(place_window_s=1.0, extend_s=0.0))
+    assert held[late].min() >= 0.9
+    _, neither = _track(scene, seed, TrackingParams(place_window_s=1.0, held_margin_s=0.0, extend_s=0.0))
+    assert neither[late].max() < 0.5
 
 
 def test_a_duplicates_poses_are_reexpressed_in_the_survivors_object_frame():
