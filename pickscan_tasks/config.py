@@ -419,11 +419,11 @@ class TrackingParams(Section):
     this many seconds after the track's end before they are first seen on (the put-down; the detected end can
     be seconds early or late: paper-1 s0's brick 2.4 s early, its mug 2.8 s late, and the next object was
     lifted 6 s after the mug's detected end) and never seen before the interaction: not an object put down
-    later beside it, nor one resting there already..."""
+    later beside it, nor one resting there already."""
 
     stay_fraction: float = Field(0.5, ge=0, le=1)
-    """...and on in at least this fraction of the window's frames that see onto or through them: the object
-    stays where it was put (an object held up by the next interaction passes through and is gone again)."""
+    """A point of the place before the interaction is back after it when it is on in at least this fraction of
+    the window's frames that see onto or through it (see ``return_fraction``)."""
 
     return_fraction: float = Field(0.5, ge=0, le=1)
     """The object was put back where it stood when this fraction of its place before the interaction is seen on

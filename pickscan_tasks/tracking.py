@@ -814,18 +814,17 @@ class GeometricTracker:
 
     def _arrived(self, states_after: np.ndarray, states_before: np.ndarray, within: int) -> np.ndarray:
         """(N,) bool: points of the window after the interaction (``states_after``, time order) that are seen
-        on there, not seen through after its first ``within`` frames before they are first seen on, on in at
-        least ``stay_fraction`` of the frames that see onto or through them, and seen through but never on
-        before the interaction (``states_before``): the object put down at the interaction's end where there
-        was room before. Not an object that rested there already (moved earlier) or arrived later (put down, or
-        held up, by a later interaction: the place is seen empty first), nor scenery first seen after the
-        interaction (off the initial scene, never seen before)."""
+        on there and not seen through after its first ``within`` frames before they are first seen on, and
+        that ``states_before`` saw through but never on: the object put down at the interaction's end where
+        there was room before. Not an object that rested there already (moved earlier) or arrived later (put
+        down, or held up, by a later interaction: the place is seen empty first), nor scenery first seen after
+        the interaction (off the initial scene, never seen before). Whether it stays does not matter: the
+        same object handled again within the window leaves its place again (twice s0's mug)."""
         on, through = states_after == 1, states_after == -1
         first_on = np.where(on.any(axis=0), np.argmax(on, axis=0), len(on))
         frame = np.arange(len(states_after))[:, None]
         empty_late = (through & (frame >= within) & (frame < first_on)).any(axis=0)
-        stays = on.sum(axis=0) >= self.params.stay_fraction * (on | through).sum(axis=0)
-        return on.any(axis=0) & ~empty_late & stays & (states_before == -1).any(axis=0) & ~(states_before == 1).any(axis=0)
+        return on.any(axis=0) & ~empty_late & (states_before == -1).any(axis=0) & ~(states_before == 1).any(axis=0)
 
     def _place_before(self, video: VideoSource, centres: list, frames: range, during: range, reach: float) -> ObjectModel | None:
         """Where the object rested before the interaction: points within ``reach`` of each of ``centres`` (world,

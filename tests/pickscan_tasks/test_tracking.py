@@ -216,7 +216,7 @@ def test_still_there_needs_the_last_view_on_and_no_flicker():
     assert _tracker(flicker_fraction=0.25)._still_there(states).tolist() == [True, False, True, False, True]
 
 
-def test_arrived_points_are_new_with_the_put_down_and_stay():
+def test_arrived_points_are_new_with_the_put_down():
     after = np.array([
         [-1, 1, -1, 1, 1, 0],
         [-1, 1, -1, 1, -1, 1],
@@ -230,13 +230,11 @@ def test_arrived_points_are_new_with_the_put_down_and_stay():
     ], np.int8)
     # 0: empty in frames 0-1 (within 2), then on: the put-down; 1: on from the start, room before: arrived;
     # 2: still empty at frame 2, after the first 2 frames: a later arrival; 3: on before too: rested there
-    # already; 4: on once, then gone (passed through); 5: never seen before: scenery, not a put-down
-    assert _tracker(stay_fraction=0.5)._arrived(after, before, within=2).tolist() == [True, True, False, False, False, False]
-    # seen empty in frame 1, past a 1-frame allowance: 0 arrives too late; with 4 frames 2 arrives in time,
-    # but stays in only 2 of its 5 views
-    assert _tracker(stay_fraction=0.5)._arrived(after, before, within=1).tolist() == [False, True, False, False, False, False]
-    assert _tracker(stay_fraction=0.5)._arrived(after, before, within=4).tolist() == [True, True, False, False, False, False]
-    assert _tracker(stay_fraction=0.4)._arrived(after, before, within=4).tolist() == [True, True, True, False, False, False]
+    # already; 4: on at once, taken again later: arrived all the same; 5: never seen before: scenery
+    assert _tracker()._arrived(after, before, within=2).tolist() == [True, True, False, False, True, False]
+    # seen empty in frame 1, past a 1-frame allowance: 0 arrives too late; with 3 frames 2 arrives in time
+    assert _tracker()._arrived(after, before, within=1).tolist() == [False, True, False, False, True, False]
+    assert _tracker()._arrived(after, before, within=3).tolist() == [True, True, True, False, True, False]
 
 
 def test_responsible_interaction_is_the_first_not_yet_ended():
