@@ -747,12 +747,13 @@ class GeometricTracker:
             f = video.frame(t)
             pts = camera_points(f.depth, video.K)
             R, t_ = f.camera[:3, :3], f.camera[:3, 3]
+            rotated = pts @ R.T.astype(np.float32)  # world points are rotated + t_
             with np.errstate(invalid="ignore"):
-                sel = ~_dilate(f.arm, p.arm_dilation_px) & (np.linalg.norm(pts @ R.T.astype(np.float32) + (t_ - centre).astype(np.float32), axis=-1) <= radius)
+                sel = ~_dilate(f.arm, p.arm_dilation_px) & (np.linalg.norm(rotated + (t_ - centre).astype(np.float32), axis=-1) <= radius)
             if off_scene:
                 sel &= np.asarray(f.distance, np.float32) >= self.rho_m
             if video.table_plane is not None:
-                sel &= ~on_plane(pts @ R.T.astype(np.float32) + t_.astype(np.float32), video.table_plane, p.place_table_m)
+                sel &= ~on_plane(rotated + t_.astype(np.float32), video.table_plane, p.place_table_m)
             normals = image_normals(pts, sel)
             sel &= _facing(pts, normals, p.min_facing_cos)
             place.add(pts[sel].astype(np.float64) @ R.T + t_, normals[sel].astype(np.float64) @ R.T)
@@ -763,13 +764,7 @@ class GeometricTracker:
         """The largest piece (:func:`largest_cluster`) of each place, and of those the one with the most points;
         None when there is none with any. A place is one piece: what else falls in its reach (a neighbour on
         the table, stray points) lies apart from it."""
-        pieces = []
-        for place in places:
-            keep = largest_cluster(place.points, self.params.place_link_m)
-            piece = ObjectModel(place.voxel, 1)
-            piece.add(place.points[keep], place.normals[keep])
-            piece.rebuild()
-            pieces.append(piece)
+        pieces = [self._subset(place, largest_cluster(place.points, self.params.place_link_m)) for place in places]
         best = max(pieces, key=len, default=None)
         return best if best is not None and len(best) else None
 
@@ -863,6 +858,7 @@ class GeometricTracker:
 
     @staticmethod
     def _subset(place: ObjectModel, keep: np.ndarray) -> ObjectModel:
+        """The points of ``place`` selected by ``keep`` (bool mask or indices), as a model of their own."""
         out = ObjectModel(place.voxel, 1)
         out.add(place.points[keep], place.normals[keep])
         out.rebuild()
