@@ -461,6 +461,11 @@ class TrackingParams(Section):
     fraction of their views is a neighbour's outline, not the object (clutter s0: the cracker box and soup
     can beside the brick "vanished" with it)."""
 
+    settle_s: float = Field(3.0, ge=0)
+    """A point of the place before the interaction that was seen empty first and then on (an object put down
+    in the window) belongs to the place only when it has stood there this long before the window ends; the
+    hand reaching for the object stands at its place for a second or so (clutter s0's brick)."""
+
     place_match_m: float = Field(0.015, gt=0)
     """The tracked pose at the interaction's start (end) holds before (after) it when the resting place's
     points lie this close to the model placed there..."""

@@ -54,6 +54,7 @@ from pickscan_tasks.arm import ColourModel
 from pickscan_tasks.candidates import fingertip_mask, on_plane
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef
 from pickscan_tasks.config import TrackingParams
+from pickscan_tasks.initial_cloud import DistanceGrid, load_grid
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
 from pickscan_tasks.oracle import STEP as ORACLE_STEP
 from storage.geometry import invert_rigid, unit_rays
@@ -114,6 +115,14 @@ class VideoSource:
         self.table_plane = None if plane is None else np.asarray(plane, np.float64)  # (4,) or None: no table found
         self._arrays = {"depth": store.input["depth"], "rgb": store.input["rgb"], "arm": store.root["arm"]["mask"], "candidate": store.root["candidates"]["mask"], "distance": store.root["moving"]["distance"]}
         self._cache: dict[str, tuple[int, np.ndarray]] = {}
+        self._store = store
+        self._scene: DistanceGrid | None = None
+
+    def scene_distance(self, points: np.ndarray) -> np.ndarray:
+        """(N,) metres from world ``points`` (N,3) to the initial cloud (its distance grid, loaded on first use)."""
+        if self._scene is None:
+            self._scene = load_grid(self._store)
+        return self._scene.distance(points)
 
     def _get(self, name: str, t: int) -> np.ndarray:
         c = t // self.chunk
@@ -796,16 +805,29 @@ class GeometricTracker:
         on_after = ((states == 1) & (np.cumsum(states == -1, axis=0) > 0)).sum(axis=0)
         return (through >= p.vanish_min_frames) & (through >= p.vanish_fraction * (through + on_after))
 
-    def _still_there(self, states: np.ndarray) -> np.ndarray:
+    def _still_there(self, states: np.ndarray, settle: int, off_scene: np.ndarray) -> np.ndarray:
         """(N,) bool: the last frame of ``states`` (time order, the window before the interaction) that sees the
         point at all sees it on the surface (an object taken earlier from beside it left a place last seen
         through), and at most ``flicker_fraction`` of the frames that see it see through it (the outline of a
-        neighbour, where the depth steps to the background behind it and a pixel of pose error sees past it)."""
+        neighbour, where the depth steps to the background behind it and a pixel of pose error sees past it).
+        A point off the initial scene (``off_scene``, (N,) bool) seen through before it is first seen on was
+        put down in the window (twice s0's mug, handled twice): only its views from then on count, and it
+        must have stood there for the last ``settle`` frames of ``states`` at least (not the hand reaching for
+        the object, when the detected interaction starts after the lift: clutter s0's brick). A point of the
+        initial scene first seen through was not put down: its outline seen from new angles (clutter s0's
+        soup can, beside the brick)."""
         seen = states != 0
+        rows = np.arange(states.shape[1])
         last = len(states) - 1 - np.argmax(seen[::-1], axis=0)
-        through = (states == -1).sum(axis=0)
-        steady = through <= self.params.flicker_fraction * seen.sum(axis=0)
-        return seen.any(axis=0) & (states[last, np.arange(states.shape[1])] == 1) & steady
+        on = states == 1
+        first_on = np.where(on.any(axis=0), np.argmax(on, axis=0), len(states))
+        since_on = np.arange(len(states))[:, None] >= first_on
+        put_down = off_scene & ((states == -1) & ~since_on).any(axis=0)
+        counted = since_on | ~put_down
+        through = ((states == -1) & counted).sum(axis=0)
+        steady = through <= self.params.flicker_fraction * (seen & counted).sum(axis=0)
+        settled = ~put_down | (len(states) - first_on >= settle)
+        return seen.any(axis=0) & (states[last, rows] == 1) & steady & settled
 
     def _arrived(self, states_after: np.ndarray, states_before: np.ndarray, within: int) -> np.ndarray:
         """(N,) bool: points of the window after the interaction (``states_after``, time order) that are seen
@@ -829,7 +851,9 @@ class GeometricTracker:
         for c in centres:
             if c is not None:
                 place = self._place(video, frames, c, reach, off_scene=False)
-                places.append(self._subset(place, self._still_there(self._states(video, place, frames)) & self._vanished(self._states(video, place, during))))
+                settle = int(np.ceil(self.params.settle_s * video.fps / max(frames.step, 1)))
+                off_scene = video.scene_distance(place.points) >= self.rho_m
+                places.append(self._subset(place, self._still_there(self._states(video, place, frames), settle, off_scene) & self._vanished(self._states(video, place, during))))
         return self._largest(places)
 
     def _place_after(self, video: VideoSource, centres: list, frames: range, frames_before: range, reach: float) -> ObjectModel | None:

@@ -212,8 +212,31 @@ def test_still_there_needs_the_last_view_on_and_no_flicker():
     ], np.int8)
     # 0: steady on; 1: last seen through (taken earlier); 2: on at its last view, through 1 of 4 views;
     # 3: never seen; 4: on at its last view, through 1 of 5 views
-    assert _tracker(flicker_fraction=0.2)._still_there(states).tolist() == [True, False, False, False, True]
-    assert _tracker(flicker_fraction=0.25)._still_there(states).tolist() == [True, False, True, False, True]
+    on_scene = np.zeros(5, bool)
+    assert _tracker(flicker_fraction=0.2)._still_there(states, 0, on_scene).tolist() == [True, False, False, False, True]
+    assert _tracker(flicker_fraction=0.25)._still_there(states, 0, on_scene).tolist() == [True, False, True, False, True]
+    # none of them is seen through before it is first seen on: off the initial scene changes nothing
+    assert _tracker(flicker_fraction=0.2)._still_there(states, 0, ~on_scene).tolist() == [True, False, False, False, True]
+
+
+def test_still_there_counts_a_put_down_from_its_first_view_on():
+    states = np.array([
+        [-1, -1, -1, -1],
+        [-1, -1, 0, -1],
+        [1, -1, 1, -1],
+        [1, 1, 1, 1],
+        [1, 1, -1, 1],
+        [1, 1, 1, 1],
+    ], np.int8)
+    # 0: empty twice, then on for 4 frames; 1: empty 3 times, on for the last 3; 2: empty once, on 3 of 4
+    # views since (through 1 of 4); 3: empty three times, on 3 of 3 views since frame 3
+    off = np.ones(4, bool)
+    assert _tracker(flicker_fraction=0.2)._still_there(states, 0, off).tolist() == [True, True, False, True]
+    assert _tracker(flicker_fraction=0.25)._still_there(states, 0, off).tolist() == [True, True, True, True]
+    # put down for less than 4 frames before the window ends: the hand reaching in, not an object
+    assert _tracker(flicker_fraction=0.25)._still_there(states, 4, off).tolist() == [True, False, True, False]
+    # on the initial scene a point first seen through is a neighbour's outline: every view counts
+    assert _tracker(flicker_fraction=0.25)._still_there(states, 0, ~off).tolist() == [False, False, False, False]
 
 
 def test_arrived_points_are_new_with_the_put_down():
@@ -279,6 +302,12 @@ class _Scene:
         x = (u - K[0, 2]) / K[0, 0] * OBJECT_Z + cam[0, 3]
         y = (v - K[1, 2]) / K[1, 1] * OBJECT_Z
         return (np.abs(x) <= SQUARE) & (np.abs(y + _object_offset(t)) <= SQUARE)  # y points down: lifted = -y
+
+    def scene_distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance to the initial scene: the wall's plane, or the object's front face at its first place."""
+        x, y, z = points.T
+        to_face = np.linalg.norm(np.stack([np.maximum(np.abs(x) - SQUARE, 0), np.maximum(np.abs(y) - SQUARE, 0), z - OBJECT_Z]), axis=0)
+        return np.minimum(np.abs(z - WALL_Z), to_face)
 
     def frame(self, t: int) -> Frame:
         obj = self.truth(t)
