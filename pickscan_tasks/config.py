@@ -441,9 +441,13 @@ class TrackingParams(Section):
     """A resting place's voxel must be seen in this many sampled frames (the moving hand is not)."""
 
     place_link_m: float = Field(0.015, gt=0)
-    """A resting place keeps only its largest piece of points linked by neighbours closer than this (2.5
+    """A resting place keeps only one piece (:attr:`place_piece_fraction`) of points linked by neighbours closer than this (2.5
     place voxels; twice s0: the top of the brick next to the mug, seen through where the camera pose is off,
     fell in the mug's place)."""
+
+    place_piece_fraction: float = Field(0.5, ge=0, le=1)
+    """Of a resting place's pieces, those with at least this fraction of the largest one's points compete, and
+    the one nearest to where the object's track starts (ends) wins: a neighbour beside it can be larger."""
 
     vanish_margin_m: float = Field(0.02, gt=0)
     """During the interaction the depth must lie this far behind a point of the place before for it to be seen through."""

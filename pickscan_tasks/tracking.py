@@ -323,16 +323,21 @@ def icp_to_segment(
     return IcpResult(pose=T, inliers=inliers, visible=len(model))
 
 
-def largest_cluster(points: np.ndarray, link_m: float) -> np.ndarray:
-    """Indices of the largest group of (N,3) points joined by chains of neighbours closer than ``link_m``
-    (metres); empty for no points."""
+def clusters(points: np.ndarray, link_m: float) -> np.ndarray:
+    """(N,) int labels of the groups of (N,3) points joined by chains of neighbours closer than ``link_m`` (metres)."""
     n = len(points)
     if n == 0:
         return np.zeros(0, np.int64)
     pairs = cKDTree(points).query_pairs(link_m, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, labels = connected_components(graph, directed=False)
-    return np.flatnonzero(labels == np.bincount(labels).argmax())
+    return connected_components(graph, directed=False)[1]
+
+
+def largest_cluster(points: np.ndarray, link_m: float) -> np.ndarray:
+    """Indices of the largest group of (N,3) points joined by chains of neighbours closer than ``link_m``
+    (metres); empty for no points."""
+    labels = clusters(points, link_m)
+    return np.flatnonzero(labels == np.bincount(labels).argmax()) if len(labels) else labels
 
 
 # ---------------------------------------------------------------------------------------------- colour
@@ -769,13 +774,23 @@ class GeometricTracker:
         place.rebuild()
         return place
 
-    def _largest(self, places) -> ObjectModel | None:
-        """The largest piece (:func:`largest_cluster`) of each place, and of those the one with the most points;
-        None when there is none with any. A place is one piece: what else falls in its reach (a neighbour on
-        the table, stray points) lies apart from it."""
-        pieces = [self._subset(place, largest_cluster(place.points, self.params.place_link_m)) for place in places]
-        best = max(pieces, key=len, default=None)
-        return best if best is not None and len(best) else None
+    def _nearest_piece(self, places: list[tuple[ObjectModel, np.ndarray]]) -> ObjectModel | None:
+        """Of the pieces (:func:`clusters`) of each place (with the centre it was searched around), those with
+        at least ``place_piece_fraction`` of the largest one's points, and of those the one coming nearest to
+        its centre; None when there is none with any point. A place is one piece: what else falls in its reach
+        (a neighbour on the table, stray points) lies apart from it, and a neighbour can be the larger
+        (paper-1 s0: the cracker box, 448 points, beside the brick, 391)."""
+        pieces = []
+        for place, centre in places:
+            labels = clusters(place.points, self.params.place_link_m)
+            for k in range(labels.max() + 1 if len(labels) else 0):
+                keep = labels == k
+                pieces.append((int(keep.sum()), float(np.linalg.norm(place.points[keep] - centre, axis=1).min()), place, keep))
+        if not pieces:
+            return None
+        biggest = max(n for n, *_ in pieces)
+        _, _, place, keep = min((pc for pc in pieces if pc[0] >= self.params.place_piece_fraction * biggest), key=lambda pc: pc[1])
+        return self._subset(place, keep)
 
     def _states(self, video: VideoSource, place: ObjectModel, frames: range) -> np.ndarray:
         """(len(frames), N) int8: how each frame sees each of the place's N world points: 1 on it (depth within
@@ -846,27 +861,27 @@ class GeometricTracker:
     def _place_before(self, video: VideoSource, centres: list, frames: range, during: range, reach: float) -> ObjectModel | None:
         """Where the object rested before the interaction: points within ``reach`` of each of ``centres`` (world,
         None = unknown) seen in ``frames`` (before the interaction), still there at the end of them
-        (:meth:`_still_there`) and vanishing in ``during`` (:meth:`_vanished`); the largest piece over the centres."""
+        (:meth:`_still_there`) and vanishing in ``during`` (:meth:`_vanished`); the nearest of the large pieces over the centres (:meth:`_nearest_piece`)."""
         places = []
         for c in centres:
             if c is not None:
                 place = self._place(video, frames, c, reach, off_scene=False)
                 settle = int(np.ceil(self.params.settle_s * video.fps / max(frames.step, 1)))
                 off_scene = video.scene_distance(place.points) >= self.rho_m
-                places.append(self._subset(place, self._still_there(self._states(video, place, frames), settle, off_scene) & self._vanished(self._states(video, place, during))))
-        return self._largest(places)
+                places.append((self._subset(place, self._still_there(self._states(video, place, frames), settle, off_scene) & self._vanished(self._states(video, place, during))), c))
+        return self._nearest_piece(places)
 
     def _place_after(self, video: VideoSource, centres: list, frames: range, frames_before: range, reach: float) -> ObjectModel | None:
         """Where the object rests after the interaction, put down off the initial scene: points within ``reach``
         of each of ``centres`` seen in ``frames`` (after the interaction) that arrived with it (:meth:`_arrived`,
-        against ``frames_before``); the largest piece over the centres."""
+        against ``frames_before``); the nearest of the large pieces over the centres (:meth:`_nearest_piece`)."""
         within = int(np.ceil(self.params.arrive_s * video.fps / max(frames.step, 1)))
         places = []
         for c in centres:
             if c is not None:
                 place = self._place(video, frames, c, reach, off_scene=True)
-                places.append(self._subset(place, self._arrived(self._states(video, place, frames), self._states(video, place, frames_before), within)))
-        return self._largest(places)
+                places.append((self._subset(place, self._arrived(self._states(video, place, frames), self._states(video, place, frames_before), within)), c))
+        return self._nearest_piece(places)
 
     def _returned(self, video: VideoSource, before: ObjectModel | None, frames: range) -> ObjectModel | None:
         """The place before the interaction when the object was put back there: its points on in at least

@@ -190,6 +190,30 @@ def _tracker(**overrides) -> GeometricTracker:
     return GeometricTracker(TrackingParams(**overrides), rho_m=0.02)
 
 
+def test_nearest_piece_prefers_a_large_piece_near_the_centre_to_the_largest():
+    from pickscan_tasks.tracking import ObjectModel
+
+    def place(points: np.ndarray) -> ObjectModel:
+        m = ObjectModel(0.001, 1)
+        m.add(points, np.tile([0.0, 0.0, 1.0], (len(points), 1)))
+        m.rebuild()
+        return m
+
+    line = lambda x0, n: np.stack([x0 + 0.01 * np.arange(n), np.zeros(n), np.zeros(n)], axis=1)  # noqa: E731
+    # a 10-point piece from x = 0.3 m, a 6-point piece from 0, a 2-point piece at -0.1 m; the centre is at 0
+    points = np.concatenate([line(0.3, 10), line(0.0, 6), line(-0.1, 2)])
+    centre = np.zeros(3)
+    # 6 >= 0.5 * 10 competes and is nearest; the 2-point piece is too small to compete
+    assert len(_tracker(place_piece_fraction=0.5)._nearest_piece([(place(points), centre)])) == 6
+    # only the largest competes
+    assert len(_tracker(place_piece_fraction=0.7)._nearest_piece([(place(points), centre)])) == 10
+    # everything competes: with the centre at x = -0.08 m the 2-point piece (0.01 m) beats the 6-point one (0.08 m)
+    assert len(_tracker(place_piece_fraction=0.0)._nearest_piece([(place(points), np.array([-0.08, 0, 0]))])) == 2
+    # over two places the piece nearest to its own place's centre wins: 10 points at 0 m beat 6 at 0.028 m
+    assert len(_tracker(place_piece_fraction=0.0)._nearest_piece([(place(points), np.array([-0.02, 0.02, 0])), (place(line(0.3, 10)), np.array([0.3, 0, 0]))])) == 10
+    assert _tracker()._nearest_piece([(place(np.zeros((0, 3))), centre)]) is None
+
+
 def test_vanished_points_are_seen_through_from_the_first_time_they_are():
     states = np.array([
         [1, 1, 1, -1],
