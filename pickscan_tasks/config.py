@@ -446,8 +446,10 @@ class TrackingParams(Section):
     fell in the mug's place)."""
 
     place_piece_fraction: float = Field(0.5, ge=0, le=1)
-    """Of a resting place's pieces, those with at least this fraction of the largest one's points compete, and
-    the one nearest to where the object's track starts (ends) wins: a neighbour beside it can be larger."""
+    """Of the pieces of the place before the interaction, those with at least this fraction of the largest
+    one's points compete, and the one nearest to where the object's track starts wins: a neighbour beside it
+    can be larger (paper-1 s0: the cracker box, 448 points, beside the brick, 391). The place after keeps its
+    largest piece (the track can end in the hand, still for a few seconds)."""
 
     vanish_margin_m: float = Field(0.02, gt=0)
     """During the interaction the depth must lie this far behind a point of the place before for it to be seen through."""

@@ -774,10 +774,10 @@ class GeometricTracker:
         place.rebuild()
         return place
 
-    def _nearest_piece(self, places: list[tuple[ObjectModel, np.ndarray]]) -> ObjectModel | None:
+    def _nearest_piece(self, places: list[tuple[ObjectModel, np.ndarray]], fraction: float) -> ObjectModel | None:
         """Of the pieces (:func:`clusters`) of each place (with the centre it was searched around), those with
-        at least ``place_piece_fraction`` of the largest one's points, and of those the one coming nearest to
-        its centre; None when there is none with any point. A place is one piece: what else falls in its reach
+        at least ``fraction`` of the largest one's points, and of those the one coming nearest to its centre
+        (1: the largest); None when there is none with any point. A place is one piece: what else falls in its reach
         (a neighbour on the table, stray points) lies apart from it, and a neighbour can be the larger
         (paper-1 s0: the cracker box, 448 points, beside the brick, 391)."""
         pieces = []
@@ -789,7 +789,7 @@ class GeometricTracker:
         if not pieces:
             return None
         biggest = max(n for n, *_ in pieces)
-        _, _, place, keep = min((pc for pc in pieces if pc[0] >= self.params.place_piece_fraction * biggest), key=lambda pc: pc[1])
+        _, _, place, keep = min((pc for pc in pieces if pc[0] >= fraction * biggest), key=lambda pc: pc[1])
         return self._subset(place, keep)
 
     def _states(self, video: VideoSource, place: ObjectModel, frames: range) -> np.ndarray:
@@ -869,7 +869,7 @@ class GeometricTracker:
                 settle = int(np.ceil(self.params.settle_s * video.fps / max(frames.step, 1)))
                 off_scene = video.scene_distance(place.points) >= self.rho_m
                 places.append((self._subset(place, self._still_there(self._states(video, place, frames), settle, off_scene) & self._vanished(self._states(video, place, during))), c))
-        return self._nearest_piece(places)
+        return self._nearest_piece(places, self.params.place_piece_fraction)
 
     def _place_after(self, video: VideoSource, centres: list, frames: range, frames_before: range, reach: float) -> ObjectModel | None:
         """Where the object rests after the interaction, put down off the initial scene: points within ``reach``
@@ -881,7 +881,9 @@ class GeometricTracker:
             if c is not None:
                 place = self._place(video, frames, c, reach, off_scene=True)
                 places.append((self._subset(place, self._arrived(self._states(video, place, frames), self._states(video, place, frames_before), within)), c))
-        return self._nearest_piece(places)
+        # the largest piece: the track can end in the hand, and a hand holding the object still for a few seconds
+        # leaves a piece there that arrived too (paper-1 s0's brick)
+        return self._nearest_piece(places, 1.0)
 
     def _returned(self, video: VideoSource, before: ObjectModel | None, frames: range) -> ObjectModel | None:
         """The place before the interaction when the object was put back there: its points on in at least

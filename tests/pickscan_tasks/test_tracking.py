@@ -204,14 +204,14 @@ def test_nearest_piece_prefers_a_large_piece_near_the_centre_to_the_largest():
     points = np.concatenate([line(0.3, 10), line(0.0, 6), line(-0.1, 2)])
     centre = np.zeros(3)
     # 6 >= 0.5 * 10 competes and is nearest; the 2-point piece is too small to compete
-    assert len(_tracker(place_piece_fraction=0.5)._nearest_piece([(place(points), centre)])) == 6
-    # only the largest competes
-    assert len(_tracker(place_piece_fraction=0.7)._nearest_piece([(place(points), centre)])) == 10
+    assert len(_tracker()._nearest_piece([(place(points), centre)], 0.5)) == 6
+    # only the largest competes (the place after: fraction 1)
+    assert len(_tracker()._nearest_piece([(place(points), centre)], 0.7)) == 10
     # everything competes: with the centre at x = -0.08 m the 2-point piece (0.01 m) beats the 6-point one (0.08 m)
-    assert len(_tracker(place_piece_fraction=0.0)._nearest_piece([(place(points), np.array([-0.08, 0, 0]))])) == 2
+    assert len(_tracker()._nearest_piece([(place(points), np.array([-0.08, 0, 0]))], 0.0)) == 2
     # over two places the piece nearest to its own place's centre wins: 10 points at 0 m beat 6 at 0.028 m
-    assert len(_tracker(place_piece_fraction=0.0)._nearest_piece([(place(points), np.array([-0.02, 0.02, 0])), (place(line(0.3, 10)), np.array([0.3, 0, 0]))])) == 10
-    assert _tracker()._nearest_piece([(place(np.zeros((0, 3))), centre)]) is None
+    assert len(_tracker()._nearest_piece([(place(points), np.array([-0.02, 0.02, 0])), (place(line(0.3, 10)), np.array([0.3, 0, 0]))], 0.0)) == 10
+    assert _tracker()._nearest_piece([(place(np.zeros((0, 3))), centre)], 0.5) is None
 
 
 def test_vanished_points_are_seen_through_from_the_first_time_they_are():
