@@ -8,8 +8,8 @@ holds them (``pickscan run SCAN --out RUNS/<scan>``), else from the ground truth
         [--speedup] [--render DIR] [--set reconstruction.KEY=VALUE ...]
 
 Per object: two-way chamfer (cm) and F-score at 5 mm after aligning with the estimated pose and ICP, median
-per-frame pose error (deg, cm) after the one fixed mesh-frame alignment (the estimated pose's at the best frame),
-seconds (median of ``--repeats``) and
+per-frame pose error (deg, cm) after the one fixed mesh-frame alignment (fitted over all frames; in brackets the
+alignment at the best frame alone), seconds (median of ``--repeats``) and
 frames. ``--speedup``: the scan's objects (first three) sequentially (one worker) and on two workers (threads, a
 two-process Dask LocalCluster), wall time of the whole stage.
 """
@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from pickscan_tasks.config import IngestParams, ReconstructionParams, load_config  # noqa: E402
 from pickscan_tasks.gt_objects import fill_objects_from_ground_truth  # noqa: E402
 from pickscan_tasks.ingest import ingest_capture  # noqa: E402
-from pickscan_tasks.metrics import mesh_accuracy, object_pose_errors  # noqa: E402
+from pickscan_tasks.metrics import fit_object_alignment, mesh_accuracy, object_pose_errors  # noqa: E402
 from pickscan_tasks.reconstruction import object_records, reconstruct_stored_object  # noqa: E402
 from storage.geometry import invert_rigid  # noqa: E402
 from storage.ground_truth import GroundTruth  # noqa: E402
@@ -96,10 +96,12 @@ def measure_object(store: ScanStore, truth: GroundTruth, record: dict, params: R
     true_mesh = load_mesh(truth.mesh_path(k))
     init = invert_rigid(truth.object_poses[k, best]) @ result.T_wo[best]
     accuracy = mesh_accuracy(result.vertices, result.faces, true_mesh.vertices, true_mesh.faces, init)
-    # Poses are compared after the alignment the estimate itself fixes at the best frame (its reference node); the
-    # ICP-refined mesh alignment may turn a symmetric object (a mug, a box) about its axis and would add that
-    # turn to every frame's error.
-    dt, dr = object_pose_errors(result.T_wo, truth.object_poses[k], init)
+    # The object frame is fixed to the mesh frame by the least-squares fit over all frames; the ICP-refined mesh
+    # alignment is not used because it may turn a symmetric object (a mug, a box) about its axis and add that
+    # turn to every frame's error. The alignment at the best frame alone (the estimate's reference node) is
+    # printed beside it: it carries that one frame's error into every other.
+    dt, dr = object_pose_errors(result.T_wo, truth.object_poses[k], fit_object_alignment(result.T_wo, truth.object_poses[k]))
+    dt_best, dr_best = object_pose_errors(result.T_wo, truth.object_poses[k], init)
     if render is not None:
         render.mkdir(parents=True, exist_ok=True)
         render_png([(result.vertices, result.faces, result.vertex_colors), (true_mesh.vertices, true_mesh.faces, None)], render / f"{label}-object{k}.png")
@@ -109,6 +111,8 @@ def measure_object(store: ScanStore, truth: GroundTruth, record: dict, params: R
         "f5mm": accuracy["f_score"],
         "pose_deg": float(np.nanmedian(dr)),
         "pose_cm": 100 * float(np.nanmedian(dt)),
+        "pose_deg_best": float(np.nanmedian(dr_best)),
+        "pose_cm_best": 100 * float(np.nanmedian(dt_best)),
         "seconds": statistics.median(seconds),
         "span_frames": record["end"] - record["start"] + 1,
         "fused": result.stats["frames_tracked"],
@@ -153,12 +157,12 @@ def main() -> None:
         store = ScanStore.open(store_path, mode="r")
         truth = GroundTruth.open(scan_dir / "gt.zarr")
         print(f"\n{scan_dir.name}: {store.num_frames} frames at {store.fps:g} fps; camera poses and arm from {cameras}")
-        print(f"{'object':<22} {'chamfer cm':>10} {'F@5mm':>6} {'pose deg':>8} {'pose cm':>7} {'s/object':>8} {'span':>5} {'fused':>5} {'lost':>4} {'unreg':>5} {'loops':>5}")
+        print(f"{'object':<22} {'chamfer cm':>10} {'F@5mm':>6} {'pose deg':>13} {'pose cm':>13} {'s/object':>8} {'span':>5} {'fused':>5} {'lost':>4} {'unreg':>5} {'loops':>5}")
         records = object_records(store)
         for record in [] if args.speedup_only else records:
             row = measure_object(store, truth, record, params, args.repeats, args.render, scan_dir.name)
             rows.append(row)
-            print(f"{row['object']:<22} {row['chamfer_cm']:>10.3f} {row['f5mm']:>6.3f} {row['pose_deg']:>8.2f} {row['pose_cm']:>7.2f} {row['seconds']:>8.1f} {row['span_frames']:>5} {row['fused']:>5} {row['lost']:>4} {row['unregistered']:>5} {row['loops']:>5}")
+            print(f"{row['object']:<22} {row['chamfer_cm']:>10.3f} {row['f5mm']:>6.3f} {row['pose_deg']:>6.2f} ({row['pose_deg_best']:>4.2f}) {row['pose_cm']:>6.2f} ({row['pose_cm_best']:>4.2f}) {row['seconds']:>8.1f} {row['span_frames']:>5} {row['fused']:>5} {row['lost']:>4} {row['unregistered']:>5} {row['loops']:>5}")
         if (args.speedup or args.speedup_only) and len(records) >= 2:
             ids = [str(r["id"]) for r in records[:3]]
             t = speedup(store_path, ids, params, args.repeats)

@@ -171,6 +171,35 @@ def object_pose_errors(poses: np.ndarray, true_mesh_poses: np.ndarray, alignment
     return dt, dr
 
 
+def fit_object_alignment(poses: np.ndarray, true_mesh_poses: np.ndarray) -> np.ndarray:
+    """The one fixed object-frame -> mesh-frame transform that best explains every frame, (4,4).
+
+    The estimate's object frame is its own (its origin the model's centroid, its axes those of the reference
+    frame), so it differs from the true mesh's frame by a constant ``A`` with ``true_mesh_poses[i] @ A ==
+    poses[i]`` for a perfect estimate. ``A``'s rotation is the chordal mean of the per-frame ``R_true^T R_est``;
+    its translation the mean of the per-frame offsets ``R_true^T (t_est - t_true)``: the least-squares fit over
+    all frames, so no single frame's error is carried into every other (as an alignment taken at one frame
+    does). Frames where either pose is not finite are ignored.
+
+    Args:
+        poses: (T,4,4) estimated object-to-world.
+        true_mesh_poses: (T,4,4) true mesh-to-world.
+
+    Returns:
+        (4,4) object frame -> mesh frame, for :func:`object_pose_errors`; identity when no frame has both.
+    """
+    ok = np.isfinite(poses).all(axis=(1, 2)) & np.isfinite(true_mesh_poses).all(axis=(1, 2))
+    align = np.eye(4)
+    if not ok.any():
+        return align
+    R_true, R_est = true_mesh_poses[ok, :3, :3], poses[ok, :3, :3]
+    M = np.einsum("nji,njk->ik", R_true, R_est)  # sum of R_true^T R_est
+    U, _, Vt = np.linalg.svd(M)
+    align[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    align[:3, 3] = np.einsum("nji,nj->ni", R_true, poses[ok, :3, 3] - true_mesh_poses[ok, :3, 3]).mean(axis=0)
+    return align
+
+
 def align_trajectory(poses: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """``poses`` (T,4,4) camera-to-world in their own world, moved rigidly into the world of ``truth`` (T,4,4).
 

@@ -14,6 +14,7 @@ from pickscan_tasks.metrics import (
     align_trajectory,
     chamfer_distance,
     f_score,
+    fit_object_alignment,
     masks_iou,
     match_intervals,
     match_one_to_one,
@@ -23,6 +24,7 @@ from pickscan_tasks.metrics import (
     temporal_iou,
     trajectory_errors,
 )
+from storage.geometry import invert_rigid
 
 
 def test_temporal_iou_of_inclusive_intervals():
@@ -131,6 +133,31 @@ def test_pose_errors_after_the_fixed_alignment():
     np.testing.assert_allclose(dt[:2], [0.0, 0.01], atol=1e-12)
     np.testing.assert_allclose(dr[:2], [0.0, 2.0], atol=1e-9)
     assert np.isnan(dt[2]) and np.isnan(dr[2])
+
+
+def test_the_fitted_alignment_recovers_a_constant_offset_and_averages_frame_errors():
+    rng = np.random.default_rng(1)
+    truth = np.tile(np.eye(4), (6, 1, 1))
+    truth[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 1.0, (6, 3))).as_matrix()
+    truth[:, :3, 3] = rng.normal(0, 0.3, (6, 3))
+    offset = np.eye(4)
+    offset[:3, :3] = Rotation.from_euler("xz", [40, -25], degrees=True).as_matrix()
+    offset[:3, 3] = [0.02, -0.01, 0.05]
+    est = truth @ offset
+    est[5] = np.nan  # ignored
+    np.testing.assert_allclose(fit_object_alignment(est, truth), offset, atol=1e-12)
+    # one frame turned 3 degrees about the object's z: an alignment taken at that frame carries the 3 degrees into
+    # the other four; the fit over five frames moves 0.6 degrees towards it, so the turned frame errs by 2.4 and
+    # the others by 0.6 (chordal mean of one-axis turns: atan of the mean sine over the mean cosine, hand-computed)
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_euler("z", 3, degrees=True).as_matrix()
+    est[0] = est[0] @ turn
+    _, dr = object_pose_errors(est, truth, fit_object_alignment(est, truth))
+    mean_turn = np.degrees(np.arctan2(np.sin(np.radians(3)) / 5, (4 + np.cos(np.radians(3))) / 5))
+    np.testing.assert_allclose(dr[:5], [3 - mean_turn] + [mean_turn] * 4, atol=1e-9)
+    _, dr_at_frame_0 = object_pose_errors(est, truth, invert_rigid(truth[0]) @ est[0])
+    np.testing.assert_allclose(dr_at_frame_0[1:5], 3.0, atol=1e-9)
+    np.testing.assert_array_equal(fit_object_alignment(np.full((2, 4, 4), np.nan), truth[:2]), np.eye(4))
 
 
 def test_surface_samples_follow_area_and_lie_on_the_mesh():
