@@ -10,24 +10,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import edt
 import numpy as np
-import torch
 from prefect import task
 from scipy.spatial import cKDTree
 
 from pickscan_tasks.common import CAMERA_GROUP, STEP_CACHE_POLICY, FramesInOrder, StoreRef, camera_poses, writing_step
 from pickscan_tasks.config import InitialCloudParams
+from pickscan_tasks.kernels import back_project_into, trilinear_distance_into
 from storage.capture import default_workers
 from storage.errors import ScanInputError
-from storage.geometry import unit_rays
 from storage.store import ScanStore
-
-# The steps parallelise over frame chunks, a thread per core; torch's own intra-op threads on top of them
-# oversubscribe the cores. Measured on 2 busy cores: 279 ms per full-frame distance query with 2 torch
-# threads, 10.9 ms with 1.
-torch.set_num_threads(1)
 
 _KEY_BITS = 21
 _KEY_OFFSET = 1 << (_KEY_BITS - 1)
@@ -45,11 +38,9 @@ def world_points(depth: np.ndarray, K: np.ndarray, pose: np.ndarray, depth_trunc
     Returns:
         (h,w,3) float32 world points.
     """
-    h, w = depth.shape
-    z = np.where(depth <= depth_trunc, depth, np.float32(np.nan)).astype(np.float32, copy=False).reshape(-1, 1)
-    camera = (unit_rays(K, h, w) * z).reshape(-1, 1, 3)
-    # cv2.transform applies the 3x4 pose in one pass, 5x faster than numpy's (N,3) @ (3,3) matmul
-    return cv2.transform(camera, np.asarray(pose[:3], np.float32)).reshape(h, w, 3)
+    out = np.empty((*depth.shape, 3), np.float32)
+    back_project_into(np.ascontiguousarray(depth, np.float32), np.asarray(K, np.float64), np.asarray(pose, np.float64), float(depth_trunc), out)
+    return out
 
 
 def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -160,21 +151,10 @@ class DistanceGrid:
         Queries outside the grid get the interpolated value at the nearest grid point plus their distance to
         it, an upper bound of the true distance (they are at least ``margin`` from the cloud anyway).
         """
-        q = torch.from_numpy(np.ascontiguousarray(query, np.float32))
-        shape = q.shape[:-1]
-        q = q.reshape(-1, 3)
-        ok = torch.isfinite(q).all(dim=1)
-        # torch's grid_sample is the trilinear sampler; NaN rows are parked at the origin and set back to NaN
-        # at the end.
-        dims = torch.tensor(self.values.shape, dtype=torch.float32)
-        g = (torch.where(ok[:, None], q, 0.0) - torch.from_numpy(self.origin.astype(np.float32))) / self.cell
-        clamped = torch.minimum(g.clamp(min=0.0), dims - 1)
-        outside = torch.linalg.vector_norm(g - clamped, dim=1) * self.cell
-        norm = (clamped * (2.0 / (dims - 1)) - 1.0).flip(1)  # grid_sample wants (x, y, z) = (W, H, D) in [-1, 1]
-        volume = torch.from_numpy(self.values)[None, None]
-        sampled = torch.nn.functional.grid_sample(volume, norm.view(1, 1, 1, -1, 3), mode="bilinear", padding_mode="border", align_corners=True)
-        out = torch.where(ok, sampled.view(-1) + outside, torch.nan)
-        return out.reshape(shape).numpy()
+        q = np.ascontiguousarray(query, np.float32)
+        out = np.empty(q.shape[:-1], np.float32)
+        trilinear_distance_into(q.reshape(-1, 3), self.values, np.asarray(self.origin, np.float64), float(self.cell), out.reshape(-1))
+        return out
 
 
 #: World up of the camera poses (gravity-aligned worlds are y up, like ARKit's).

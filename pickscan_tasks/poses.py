@@ -8,6 +8,8 @@ held object) are outliers that the correspondence gate and the robust weight kee
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 from prefect import task
 from scipy.spatial import cKDTree
@@ -15,6 +17,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, camera_poses, writing_step
 from pickscan_tasks.config import PoseParams
+from storage.capture import default_workers
 
 #: Huber threshold of the point-to-plane residual, metres (about twice the depth noise at arm's length).
 HUBER_M = 0.005
@@ -47,7 +50,9 @@ def icp_point_to_plane(
     inlier_fraction = 0.0
     for _ in range(params.iterations):
         p = source @ T[:3, :3].T + T[:3, 3]
-        dist, idx = target_tree.query(p, distance_upper_bound=params.max_correspondence_m, workers=-1)
+        # one thread per query: the keyframes already run on a thread per core, and a pool started for every
+        # query of 1500 points spent 21 of refine_poses' 31 s waiting on its threads (paper-1 s0, 2 busy cores)
+        dist, idx = target_tree.query(p, distance_upper_bound=params.max_correspondence_m)
         ok = np.isfinite(dist)
         inlier_fraction = float(ok.mean()) if len(ok) else 0.0
         if ok.sum() < 30:
@@ -111,37 +116,62 @@ def interpolate_corrections(frames: np.ndarray, corrections: np.ndarray, num_fra
     return out
 
 
-def refine_poses(read_depth, vio: np.ndarray, K: np.ndarray, cloud: np.ndarray, fps: float, params: PoseParams, depth_trunc: float, seed: int = 0) -> tuple[np.ndarray, dict]:
-    """Refined (T,4,4) camera-to-world poses and a summary (keyframes, inlier fraction, correction sizes).
+def refine_keyframe(depth: np.ndarray, vio_pose: np.ndarray, K: np.ndarray, tree: cKDTree, cloud: np.ndarray, normals: np.ndarray, params: PoseParams, depth_trunc: float, rng: np.random.Generator) -> tuple[np.ndarray, float] | None:
+    """One keyframe's refined camera-to-world pose and inlier fraction; None when it has under 100 depth pixels.
 
     Args:
-        read_depth: ``read_depth(i)`` -> (h,w) depth of frame i.
+        depth: (h,w) metres, NaN where missing.
+        vio_pose: (4,4) its ``camera`` step pose, the start.
+        tree, cloud, normals: the initial cloud (N,3), its KD-tree and its (N,3) normals.
+        rng: draws the ``params.sample_points`` pixels aligned.
+    """
+    depth = np.asarray(depth, np.float32)
+    v, u = np.nonzero(np.isfinite(depth) & (depth <= depth_trunc))
+    if len(v) < 100:
+        return None
+    pick = rng.choice(len(v), min(params.sample_points, len(v)), replace=False)
+    z = depth[v[pick], u[pick]]
+    src = np.stack([(u[pick] - K[0, 2]) / K[0, 0] * z, (v[pick] - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    return icp_point_to_plane(src, tree, cloud, normals, vio_pose, params)
+
+
+def refine_poses(depth, vio: np.ndarray, K: np.ndarray, cloud: np.ndarray, fps: float, params: PoseParams, depth_trunc: float, seed: int = 0, chunk: int = 32) -> tuple[np.ndarray, dict]:
+    """Refined (T,4,4) camera-to-world poses and a summary (keyframes, inlier fraction, correction sizes).
+
+    Keyframes are refined on a thread per core, a block of ``chunk`` frames at a time (read once: reading
+    single frames from zarr decompresses their whole chunk each time); keyframe ``f`` samples its pixels
+    with the generator seeded ``(seed, f)``, so the result does not depend on the threads.
+
+    Args:
+        depth: (T,h,w) depth in metres, NaN where missing, sliceable along frames (a zarr array or numpy).
         vio: (T,4,4) device poses.
         cloud: (N,3) initial cloud.
+        chunk: frames read at a time (the store's frame chunk).
     """
     T = len(vio)
     if not params.refine or T == 0:
         return vio.copy(), {"refined": False}
-    rng = np.random.default_rng(seed)
     normals = estimate_normals(cloud)
     tree = cKDTree(cloud)
     stride = max(1, int(round(params.keyframe_interval_s * fps)))
     keyframes = np.unique(np.r_[np.arange(0, T, stride), T - 1])
+
+    def block(start: int) -> list[tuple[int, tuple[np.ndarray, float] | None]]:
+        frames = np.asarray(depth[start : start + chunk])
+        return [
+            (int(f), refine_keyframe(frames[f - start], vio[f], K, tree, cloud, normals, params, depth_trunc, np.random.default_rng([seed, int(f)])))
+            for f in keyframes[(keyframes >= start) & (keyframes < start + chunk)]
+        ]
+
+    with ThreadPoolExecutor(default_workers(), thread_name_prefix="keyframes") as pool:
+        results = [r for rs in pool.map(block, range(0, T, chunk)) for r in rs]
     corrections, inliers, used = [], [], []
-    for f in keyframes:
-        depth = np.asarray(read_depth(int(f)), np.float32)
-        v, u = np.nonzero(np.isfinite(depth) & (depth <= depth_trunc))
-        if len(v) < 100:
+    for f, result in results:
+        if result is None or result[1] < 0.3:  # too little of the frame is the known scene: keep the device pose here
             continue
-        pick = rng.choice(len(v), min(params.sample_points, len(v)), replace=False)
-        z = depth[v[pick], u[pick]]
-        src = np.stack([(u[pick] - K[0, 2]) / K[0, 0] * z, (v[pick] - K[1, 2]) / K[1, 1] * z, z], axis=1)
-        refined, inlier = icp_point_to_plane(src, tree, cloud, normals, vio[f], params)
-        if inlier < 0.3:  # too little of the frame is the known scene: keep the device pose here
-            continue
-        corrections.append(refined @ np.linalg.inv(vio[f]))
-        inliers.append(inlier)
-        used.append(int(f))
+        corrections.append(result[0] @ np.linalg.inv(vio[f]))
+        inliers.append(result[1])
+        used.append(f)
     correction = interpolate_corrections(np.asarray(used, float), smooth_corrections(np.asarray(corrections).reshape(-1, 4, 4), params.smoothing_keyframes), T)
     refined = correction @ vio
     shift = np.linalg.norm(refined[:, :3, 3] - vio[:, :3, 3], axis=1)
@@ -162,7 +192,7 @@ def refine_poses_task(cloud_ref: StoreRef, camera: StoreRef, params: PoseParams,
     with writing_step(cloud_ref.store, "poses", params.model_dump(mode="json"), fingerprint) as (store, group, attrs):
         depth = store.input["depth"]
         cloud = np.asarray(store.root["initial_cloud"]["points"][...])
-        refined, summary = refine_poses(lambda i: depth[i], camera_poses(store), store.K, cloud, store.fps, params, depth_trunc)
+        refined, summary = refine_poses(depth, camera_poses(store), store.K, cloud, store.fps, params, depth_trunc, chunk=int(depth.chunks[0]))
         group.create_array("refined", data=refined)
         attrs.update(summary)
     return StoreRef(store=cloud_ref.store, group="poses", fingerprint=fingerprint)
