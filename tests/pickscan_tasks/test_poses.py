@@ -8,7 +8,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from pickscan_tasks.config import PoseParams
-from pickscan_tasks.poses import estimate_normals, icp_point_to_plane, interpolate_corrections
+from pickscan_tasks.poses import estimate_normals, icp_point_to_plane, interpolate_corrections, refine_poses
 
 
 def _corner(rng):
@@ -55,3 +55,48 @@ def test_corrections_interpolate_between_keyframes_and_hold_at_the_ends():
     np.testing.assert_allclose(out[4, :3, 3], [0.05, 0, 0])
     assert np.degrees(Rotation.from_matrix(out[4, :3, :3]).magnitude()) == pytest.approx(5.0, abs=1e-9)
 
+
+
+def _corner_depth(eye: np.ndarray, K: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Depth image and camera-to-world pose of a camera at ``eye`` looking at the corner of three unit squares
+    (x = 0, y = 0 and z = 0 planes), OpenCV axes with world z up."""
+    fwd = np.array([0.3, 0.3, 0.3]) - eye
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([right, np.cross(fwd, right), fwd], axis=1)
+    pose[:3, 3] = eye
+    v, u = np.mgrid[0:h, 0:w]
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones((h, w))], axis=-1) @ pose[:3, :3].T
+    depth = np.full((h, w), np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for axis in range(3):
+            t = -eye[axis] / rays[..., axis]  # z-depth, since the camera-frame rays have z = 1
+            hit = eye + t[..., None] * rays
+            others = [a for a in range(3) if a != axis]
+            inside = (t > 0) & np.all((hit[..., others] >= 0) & (hit[..., others] <= 1), axis=-1)
+            depth = np.where(inside, np.minimum(depth, t), depth)
+    return np.where(np.isfinite(depth), depth, np.nan).astype(np.float32), pose
+
+
+def test_refinement_removes_a_constant_device_error_whatever_the_chunking():
+    rng = np.random.default_rng(2)
+    K = np.array([[50.0, 0, 32], [0, 50.0, 24], [0, 0, 1]])
+    frames = [_corner_depth(np.array([1.2 + 0.02 * i, 1.0, 1.3 - 0.01 * i]), K, 48, 64) for i in range(12)]
+    depth = np.stack([d for d, _ in frames])
+    truth = np.stack([p for _, p in frames])
+    error = np.eye(4)
+    error[:3, :3] = Rotation.from_euler("y", 1.0, degrees=True).as_matrix()
+    error[:3, 3] = [0.01, -0.005, 0.0]
+    device = error @ truth
+    params = PoseParams(keyframe_interval_s=0.25, iterations=15, smoothing_keyframes=3)
+    refined, summary = refine_poses(depth, device, K, _corner(rng), fps=4.0, params=params, depth_trunc=5.0, chunk=32)
+    assert summary["keyframes"] == 12
+    assert np.linalg.norm(refined[:, :3, 3] - truth[:, :3, 3], axis=1).max() < 0.002
+    angles = np.degrees(Rotation.from_matrix(np.einsum("nji,njk->nik", truth[:, :3, :3], refined[:, :3, :3])).magnitude())
+    assert angles.max() < 0.1
+    # keyframes sample their pixels with generators of their own: blocks of 5 frames on the thread pool give
+    # the same poses as one block of 32
+    again, _ = refine_poses(depth, device, K, _corner(np.random.default_rng(2)), fps=4.0, params=params, depth_trunc=5.0, chunk=5)
+    np.testing.assert_array_equal(again, refined)
