@@ -94,7 +94,7 @@ def for_each_chunk(store: ScanStore, work, start: int = 0, stop: int | None = No
     """Call ``work(a, b)`` for every chunk-aligned frame range, on a thread per core.
 
     Each call computes and writes its own chunk, so every zarr chunk keeps exactly one writer. Threads
-    suffice because the heavy parts (numpy on whole images, torch, OpenCV, KD-trees) release the GIL:
+    suffice because the heavy parts (numpy on whole images, the numba kernels, OpenCV, KD-trees) release the GIL:
     measured 1.5-1.7x on 2 cores for the per-frame steps.
     """
     from storage.capture import default_workers

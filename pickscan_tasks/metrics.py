@@ -171,6 +171,12 @@ def object_pose_errors(poses: np.ndarray, true_mesh_poses: np.ndarray, alignment
     return dt, dr
 
 
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest (Frobenius) to a (3,3) matrix; for a sum of rotations, their chordal mean."""
+    U, _, Vt = np.linalg.svd(M)
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
 def fit_object_alignment(poses: np.ndarray, true_mesh_poses: np.ndarray) -> np.ndarray:
     """The one fixed object-frame -> mesh-frame transform that best explains every frame, (4,4).
 
@@ -193,9 +199,7 @@ def fit_object_alignment(poses: np.ndarray, true_mesh_poses: np.ndarray) -> np.n
     if not ok.any():
         return align
     R_true, R_est = true_mesh_poses[ok, :3, :3], poses[ok, :3, :3]
-    M = np.einsum("nji,njk->ik", R_true, R_est)  # sum of R_true^T R_est
-    U, _, Vt = np.linalg.svd(M)
-    align[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    align[:3, :3] = nearest_rotation(np.einsum("nji,njk->ik", R_true, R_est))  # sum of R_true^T R_est
     align[:3, 3] = np.einsum("nji,nj->ni", R_true, poses[ok, :3, 3] - true_mesh_poses[ok, :3, 3]).mean(axis=0)
     return align
 
@@ -209,9 +213,7 @@ def align_trajectory(poses: np.ndarray, truth: np.ndarray) -> np.ndarray:
     with non-finite poses are ignored in the fit.
     """
     ok = np.isfinite(poses).all(axis=(1, 2)) & np.isfinite(truth).all(axis=(1, 2))
-    M = np.einsum("nij,nkj->ik", truth[ok, :3, :3], poses[ok, :3, :3])
-    U, _, Vt = np.linalg.svd(M)
-    W = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    W = nearest_rotation(np.einsum("nij,nkj->ik", truth[ok, :3, :3], poses[ok, :3, :3]))
     t = (truth[ok, :3, 3] - poses[ok, :3, 3] @ W.T).mean(axis=0)
     align = np.eye(4)
     align[:3, :3], align[:3, 3] = W, t

@@ -135,11 +135,16 @@ def test_pose_errors_after_the_fixed_alignment():
     assert np.isnan(dt[2]) and np.isnan(dr[2])
 
 
+def _random_poses(rng: np.random.Generator, n: int, turn_rad: float, spread_m: float) -> np.ndarray:
+    """(n,4,4) rigid poses: rotation vectors with per-axis spread ``turn_rad``, positions with ``spread_m``."""
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, turn_rad, (n, 3))).as_matrix()
+    poses[:, :3, 3] = rng.normal(0, spread_m, (n, 3))
+    return poses
+
+
 def test_the_fitted_alignment_recovers_a_constant_offset_and_averages_frame_errors():
-    rng = np.random.default_rng(1)
-    truth = np.tile(np.eye(4), (6, 1, 1))
-    truth[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 1.0, (6, 3))).as_matrix()
-    truth[:, :3, 3] = rng.normal(0, 0.3, (6, 3))
+    truth = _random_poses(np.random.default_rng(1), 6, turn_rad=1.0, spread_m=0.3)
     offset = np.eye(4)
     offset[:3, :3] = Rotation.from_euler("xz", [40, -25], degrees=True).as_matrix()
     offset[:3, 3] = [0.02, -0.01, 0.05]
@@ -171,10 +176,7 @@ def test_surface_samples_follow_area_and_lie_on_the_mesh():
 
 
 def test_a_trajectory_in_another_world_is_aligned_back():
-    rng = np.random.default_rng(0)
-    truth = np.tile(np.eye(4), (20, 1, 1))
-    truth[:, :3, :3] = Rotation.from_rotvec(rng.normal(0, 0.3, (20, 3))).as_matrix()
-    truth[:, :3, 3] = rng.normal(0, 0.5, (20, 3))
+    truth = _random_poses(np.random.default_rng(0), 20, turn_rad=0.3, spread_m=0.5)
     other_world = np.eye(4)
     other_world[:3, :3] = Rotation.from_euler("yx", [70, -20], degrees=True).as_matrix()
     other_world[:3, 3] = [1.0, -2.0, 0.5]
