@@ -17,6 +17,7 @@ from flows.process_scan import STAGES, _Steps, downstream_steps, process_scan, s
 from pickscan_tasks.config import PickScanConfig, dump_config
 from pickscan_tasks.metrics import mesh_accuracy
 from pickscan_tasks.evaluation import OBJECT_COLUMNS, RESULT_COLUMNS, ChamferFn, failed_row, mean_row, score_run_task
+from pickscan_tasks.ingest import current_store_ref
 from pickscan_tasks.oracle import STEP as ORACLE_STEP
 from pickscan_tasks.oracle import oracle_seeds_task
 from pickscan_tasks.results_tables import results_markdown, write_csv
@@ -24,7 +25,7 @@ from storage.capture import default_workers
 from storage.errors import ScanInputError, disk_full
 from storage.ground_truth import GroundTruth
 from storage.mesh_io import TexturedMesh
-from storage.store import ScanStore
+from storage.store import ScanStore, share_input
 
 #: ``ours``: the method with its configuration; ``oracle-mask``: true masks in each handled object's clearest
 #: frame instead of discovery (SAM*'s analogue); ``gt-arm``: ours with the ground-truth arm masks.
@@ -103,6 +104,16 @@ def run_oracle_mask(scan_dir: Path, run_dir: Path, config: PickScanConfig, until
     write_timings(step, run_dir, started)
 
 
+def share_ingest(ingested: Path, store: Path) -> None:
+    """Give the run store ``store`` the input of the store ``ingested`` (another method's run of the same scan)
+    as hard links, unless it already holds that input: every method ingests the same capture with the same
+    parameters, and a copy each cost 1.5 GB and half a minute per 5400 frames. A store that already holds it
+    keeps its steps (the cache of an earlier evaluation)."""
+    fingerprint = ScanStore.open(ingested, mode="r").input.attrs["input_fingerprint"]
+    if current_store_ref(store, fingerprint) is None:
+        share_input(ingested, store)
+
+
 def _plain(row: dict) -> dict:
     """NaN -> None, for JSON artifacts."""
     return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in row.items()}
@@ -136,11 +147,14 @@ def evaluate(dataset: Path, out: Path, methods: tuple[str, ...] = METHODS, confi
     rows, object_rows = [], []
     for scan_dir in scans:
         scene = scan_dir.name
+        ingested: Path | None = None  # the first run's store: later methods share its input chunks
         for method in methods:
             run_dir = out / "runs" / scene / method
             cfg = method_config(method, scan_dir, config)
             started = time.perf_counter()
             try:
+                if ingested is not None:
+                    share_ingest(ingested, run_dir / "scan.zarr")
                 if method == "oracle-mask":
                     run_oracle_mask(scan_dir, run_dir, cfg, until)
                 else:
@@ -155,6 +169,7 @@ def evaluate(dataset: Path, out: Path, methods: tuple[str, ...] = METHODS, confi
                 get_run_logger().error(f"{scene} / {method} failed: {message}")
                 rows.append(failed_row(scene, method, message if isinstance(exc, ScanInputError) else f"{type(exc).__name__}: {message}"))
                 continue
+            ingested = ingested or run_dir / "scan.zarr"
             rows.append({"scene": scene, "method": method, **scores.row, "wall_s": round(wall_s, 3)})
             object_rows += [{"scene": scene, "method": method, **o} for o in scores.objects]
     rows += [mean_row(rows, method) for method in methods]

@@ -25,6 +25,8 @@ def ingest_flow(scan: Path, out: Path, params: IngestParams = IngestParams(), ov
     """
     fingerprint = fingerprint_task(scan, params)
     current = current_store_ref(out, fingerprint)
-    if current is None and Path(out).exists() and not overwrite:
+    if current is not None:
+        return current  # whoever made it (this flow, or storage.store.share_input from another method's run)
+    if Path(out).exists() and not overwrite:
         raise ScanInputError(out, "already exists and holds another capture or other ingest parameters; pass --overwrite to replace it")
-    return ingest_task.with_options(refresh_cache=current is None)(scan, out, params, fingerprint)
+    return ingest_task.with_options(refresh_cache=True)(scan, out, params, fingerprint)

@@ -19,7 +19,9 @@ same ``chunk_frames`` everywhere, and each chunk has exactly one writer.
 
 from __future__ import annotations
 
+import os
 import shutil
+import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import cached_property
@@ -279,3 +281,38 @@ def replace_directory(src: Path, dst: Path) -> None:
     src.rename(dst)
     if aside is not None:
         shutil.rmtree(aside, ignore_errors=True)
+
+
+def share_input(source: Path, target: Path) -> None:
+    """Make ``target`` a new store holding only the complete ``input`` group of the store ``source``, its chunk
+    files hard-linked (copied where the two stores are on different file systems), every ``zarr.json``
+    copied; what was at ``target`` is replaced, never left half-written.
+
+    This is how the methods of one evaluation share one ingest of a capture (1.5 GB for 5400 frames): a
+    store's input chunks are written once, by ingest into a fresh directory, and never rewritten, so the
+    stores cannot change each other's frames. Metadata is copied because attributes are rewritten in place.
+
+    Raises:
+        StoreError: ``source`` is not a store with a complete input group.
+    """
+    source, target = Path(source), Path(target)
+    ScanStore.open(source, mode="r")  # a store, its input complete
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.parent / f".{target.name}.partial-{uuid.uuid4().hex[:12]}"
+    try:
+        tmp.mkdir()
+        shutil.copy2(source / "zarr.json", tmp / "zarr.json")
+        for path in sorted((source / INPUT_GROUP).rglob("*")):
+            dest = tmp / path.relative_to(source)
+            if path.is_dir():
+                dest.mkdir(parents=True, exist_ok=True)
+            elif path.name == "zarr.json":
+                shutil.copy2(path, dest)
+            else:
+                try:
+                    os.link(path, dest)
+                except OSError:  # another file system (or one without hard links)
+                    shutil.copy2(path, dest)
+        replace_directory(tmp, target)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -203,6 +203,17 @@ def test_second_eval_reuses_the_runs(evaluated):
         assert {k: v for k, v in after[key].items() if k != "wall_s"} == {k: v for k, v in before[key].items() if k != "wall_s"}
 
 
+def test_methods_share_one_ingest_of_the_capture(evaluated):
+    _, results, _ = evaluated
+    runs = results / "runs" / "tiny"
+    chunks = sorted((runs / "ours" / "scan.zarr" / "input" / "rgb").rglob("c/*/*/*/*"))
+    assert chunks
+    for chunk in chunks:  # oracle-mask's input chunks are ours's files, not copies
+        assert (runs / "oracle-mask" / chunk.relative_to(runs / "ours")).stat().st_ino == chunk.stat().st_ino
+    oracle = json.loads((runs / "oracle-mask" / "timings.json").read_text())
+    assert oracle["ingest"]["frames"] == ScanStore.open(runs / "ours" / "scan.zarr", mode="r").num_frames
+
+
 def test_gt_arm_runs_with_the_true_arm(tmp_path):
     cfg = method_config("gt-arm", tmp_path / "scan", PickScanConfig())
     assert cfg.arm.backend == "gt" and cfg.arm.gt_path == tmp_path / "scan" / "gt.zarr" and cfg.poses == PickScanConfig().poses

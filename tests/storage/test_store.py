@@ -68,3 +68,37 @@ def test_step_group_is_complete_only_after_mark(tmp_path):
     # Starting the step again discards the old outputs and the mark.
     s.begin_step("moving", params={"rho_m": 0.03}, input_fingerprint="def")
     assert not s.step_is_complete("moving") and "distance" not in s.root["moving"]
+
+
+def test_shared_input_links_the_chunks_and_copies_the_metadata(tmp_path):
+    from storage.store import share_input
+
+    s = _store(tmp_path)
+    s.input["depth"][...] = np.arange(5 * 4 * 3, dtype=np.float32).reshape(5, 4, 3)
+    s.mark_complete(INPUT_GROUP)
+    s.begin_step("moving", params={}, input_fingerprint="f")  # a step of the source: not shared
+    target = tmp_path / "runs" / "b.zarr"
+    target.mkdir(parents=True)
+    (target / "stale").write_text("replaced")
+    share_input(tmp_path / "s.zarr", target)
+
+    shared = ScanStore.open(target)
+    assert list(shared.steps()) == [INPUT_GROUP] and not (target / "stale").exists()
+    np.testing.assert_array_equal(shared.input["depth"][...], s.input["depth"][...])
+    chunk = next((tmp_path / "s.zarr" / INPUT_GROUP / "depth").rglob("c/*/*/*"))
+    twin = target / chunk.relative_to(tmp_path / "s.zarr")
+    assert twin.stat().st_ino == chunk.stat().st_ino  # one file on disk
+    meta = target / INPUT_GROUP / "zarr.json"
+    assert meta.stat().st_ino != (tmp_path / "s.zarr" / INPUT_GROUP / "zarr.json").stat().st_ino
+    shared.input.attrs["note"] = "mine"  # attributes are rewritten in place: the source's must not change
+    assert "note" not in ScanStore.open(tmp_path / "s.zarr").input.attrs
+    assert not list(tmp_path.glob("runs/.b.zarr.partial-*"))
+
+
+def test_sharing_an_incomplete_input_is_refused(tmp_path):
+    from storage.store import share_input
+
+    _store(tmp_path)
+    with pytest.raises(StoreError, match="input group is incomplete"):
+        share_input(tmp_path / "s.zarr", tmp_path / "b.zarr")
+    assert not (tmp_path / "b.zarr").exists()
