@@ -528,10 +528,38 @@ class TrackingParams(Section):
     initial scene in pieces that come this close to the arm (the object in the hand; twice s0: 0.42 mean
     IoU on the mug's frames that were empty)."""
 
+    held_depth_m: float = Field(0.25, gt=0)
+    """Held pieces lie within this many metres in depth of the hand's median depth (its fingertip rows): the
+    background is off the initial scene too where the static phase never saw it, and object-coloured walls
+    joined the hand's piece (paper-2 s1's sugar box: 12716 background pixels a frame in its masks; interaction
+    IoU 0.086 -> 0.327, its tomato can 0.343 -> 0.778). 0.15 cut twice s0's brick (0.860 -> 0.803)."""
+
     hand_band: float = Field(0.5, gt=0, le=1)
     """Held pieces touch the hand: the arm's rows in the top this-fraction of its vertical extent (the arm
     enters from the image's bottom edge, as for the candidates' fingertips; twice s0: the forearm passed
     next to the resting brick, whose colour is close to the mug's)."""
+
+    hand_arm_log_odds: float = Field(0.5)
+    """The arm mask misses the hand's shaded fingers beside a held object, and every part of an interaction
+    frame's mask (depth, candidate, colour growth) took them in (clutter s0's mug: 231 hand pixels a frame
+    against its own 698). Pixels within ``hand_reach_px`` of the arm mask that the arm step's colour model
+    (``arm/colour_log_odds``, ``appearance`` backend) scores above this and whose colour is more the hand's
+    than the object's (``hand_log_odds``) are the hand and never the object's. Measured on the benchmark's
+    discovery outputs, interaction IoU off / 0.5 / 1.0: clutter s0's mug 0.584 / 0.704 / 0.645 and brick
+    0.724 / 0.797 / 0.731, paper-1 s0's mug 0.795 / 0.766 / 0.795 (its own lit side is arm-coloured) and
+    brick 0.793 / 0.794 / 0.794. Without that colour model (``gt``, ``onnx`` backends) nothing is removed."""
+
+    hand_log_odds: float = Field(0.0)
+    """...and whose log-odds hand vs object exceed this: the hand's colours sampled from the arm mask near the
+    candidates over the interaction, the object's from the seed mask's pixels that are not arm-coloured (the
+    seed is a candidate mask: clutter s0's mug seed held 223 hand pixels of 1153)."""
+
+    hand_frames: int = Field(16, ge=1)
+    """Frames spread over the interaction whose arm pixels near the candidate sample the hand's colours."""
+
+    hand_reach_px: int = Field(12, ge=0)
+    """The hand's pixels are looked for within this many pixels of the arm mask (square kernel; skin-coloured
+    things elsewhere stay)."""
 
     held_margin_s: float = Field(1.0, ge=0)
     """Within this many seconds outside the detected interaction, a frame whose resting place is seen

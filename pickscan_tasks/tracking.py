@@ -117,6 +117,9 @@ class VideoSource:
         self._cache: dict[str, tuple[int, np.ndarray]] = {}
         self._store = store
         self._scene: DistanceGrid | None = None
+        arm = store.root["arm"]
+        #: the arm step's colour model (arm against scene), None when its backend learns none
+        self.arm_colours = ColourModel(np.asarray(arm["colour_log_odds"][...]), int(arm.attrs["params"]["color_bins"])) if "colour_log_odds" in arm else None
 
     def scene_distance(self, points: np.ndarray) -> np.ndarray:
         """(N,) metres from world ``points`` (N,3) to the initial cloud (its distance grid, loaded on first use)."""
@@ -526,6 +529,16 @@ def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
     if px <= 0:
         return mask
     return cv2.dilate(mask.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)).astype(bool)
+
+
+@dataclass(frozen=True)
+class HandColours:
+    """What tells the pixels of the hand that the arm mask missed (its shaded fingers beside a held object) from
+    the object's: the arm step's colour model (log-odds arm vs scene) and one of the hand against this object
+    (log-odds hand vs object, :meth:`GeometricTracker._hand_colours`)."""
+
+    arm: ColourModel
+    hand_vs_object: ColourModel
 
 
 @dataclass
@@ -939,11 +952,53 @@ class GeometricTracker:
     def _held(self, frame: Frame, colours: ColourModel) -> np.ndarray | None:
         """An interaction frame's mask from colour alone (:func:`held_by_colour`); None when it is too small."""
         p = self.params
+        arm = _dilate(frame.arm, p.arm_dilation_px)
+        hand = fingertip_mask(arm, p.hand_band)
         with np.errstate(invalid="ignore"):
             moved = np.asarray(frame.distance, np.float32) >= self.rho_m
-        arm = _dilate(frame.arm, p.arm_dilation_px)
-        mask = held_by_colour(frame.rgb, moved, arm, fingertip_mask(arm, p.hand_band), colours, p.held_reach_px, p.colour_min_log_odds)
+            hand_depth = frame.depth[hand & np.isfinite(frame.depth)]
+            if hand_depth.size:
+                # what the hand holds is at the hand's depth: the wall behind it is off the initial scene too
+                moved &= np.abs(frame.depth - np.median(hand_depth)) <= p.held_depth_m
+        mask = held_by_colour(frame.rgb, moved, arm, hand, colours, p.held_reach_px, p.colour_min_log_odds)
         return mask if mask.sum() >= p.min_mask_px else None
+
+    def _hand_colours(self, video: VideoSource, seed: TrackSeed) -> HandColours | None:
+        """The colour models that tell the hand from this object (:class:`HandColours`); None without the arm
+        step's colour model (the ``gt`` and ``onnx`` backends: nothing is then taken for the hand).
+
+        The hand's samples are the arm mask's pixels within ``hand_reach_px`` of the candidate mask in
+        ``hand_frames`` frames spread over the interaction; the object's are the seed mask's pixels (eroded by a
+        pixel, the arm's neighbourhood left out) that are not arm-coloured (arm log-odds at most
+        ``hand_arm_log_odds``): the seed is a candidate mask, and the fingers the arm mask missed are in it too.
+        """
+        p = self.params
+        if video.arm_colours is None:
+            return None
+        best = video.frame(seed.best_frame)
+        own = cv2.erode(seed.mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~_dilate(best.arm, p.arm_dilation_px)
+        own &= video.arm_colours.score(best.rgb) <= p.hand_arm_log_odds
+        hand = []
+        for t in np.unique(np.linspace(seed.start, seed.end, p.hand_frames).round().astype(int)):
+            f = video.frame(int(t))
+            hand.append(f.rgb[f.arm & _dilate(f.candidate, p.hand_reach_px)])
+        hand_px = np.concatenate(hand)
+        if not own.any() or not len(hand_px):
+            return None
+        return HandColours(arm=video.arm_colours, hand_vs_object=ColourModel.learn(hand_px, best.rgb[own], p.colour_bins))
+
+    def _hand(self, frame: Frame, colours: HandColours | None) -> np.ndarray:
+        """(h,w) bool: the frame's pixels within ``hand_reach_px`` of its arm mask that are arm-coloured (arm
+        log-odds above ``hand_arm_log_odds``) and more the hand's colour than the object's (above
+        ``hand_log_odds``), which no mask of the object takes; none without ``colours``."""
+        p = self.params
+        if colours is None or not frame.arm.any():
+            return np.zeros(frame.arm.shape, bool)
+        near = _dilate(frame.arm, p.hand_reach_px)
+        rgb = frame.rgb[near]
+        hand = np.zeros(frame.arm.shape, bool)
+        hand[near] = (colours.arm.score(rgb) > p.hand_arm_log_odds) & (colours.hand_vs_object.score(rgb) > p.hand_log_odds)
+        return hand
 
     def _rest_mask(self, video: VideoSource, frame: Frame, place: ObjectModel | None) -> tuple[np.ndarray | None, bool]:
         """The mask of a resting place (world points) in ``frame`` (None when there is none or it is empty) and
@@ -960,6 +1015,7 @@ class GeometricTracker:
         model, origin = self._seed(video, seed)
         best = video.frame(seed.best_frame)
         colours = learn_object_colours(best.rgb, seed.mask, _dilate(best.arm, p.arm_dilation_px), (p.colour_gap_px, p.colour_surround_px), p.colour_bins)
+        hand_colours = self._hand_colours(video, seed)
         before = after = None
         span = (seed.start, seed.end)  # the frames tracked in the hand: the interaction and its extensions
         if origin is not None and len(model):
@@ -1027,11 +1083,12 @@ class GeometricTracker:
                         # hand may hold another object of that colour)
                         mask = self._held(frame, colours)
                 if mask is not None:
+                    hand = self._hand(frame, hand_colours)
                     if colours is not None:
                         # up to the arm itself: the depth steps keep a dilated margin from it, colour can tell
                         # the object's pixels in that margin from the hand's
-                        mask = grow_by_colour(mask, frame.rgb, frame.arm, colours, p.colour_ring_px, p.colour_min_log_odds)
-                    out[t - a] = mask
+                        mask = grow_by_colour(mask, frame.rgb, frame.arm | hand, colours, p.colour_ring_px, p.colour_min_log_odds)
+                    out[t - a] = mask & ~hand
                     masked += 1
             write_masks(a, out)
         self._rest_poses(model, poses, span, before, after)

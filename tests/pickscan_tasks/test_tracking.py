@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from pickscan_tasks.arm import LUMA_BINS, ColourModel, colour_bins
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.tracking import (
     Frame,
@@ -182,6 +183,72 @@ def test_held_by_colour_is_the_moved_object_coloured_piece_at_the_hand():
     assert not held_by_colour(rgb, moved, arm, hand, colours, reach_px=1, min_log_odds=0.5).any()
 
 
+def _arm_colours(scores: dict[tuple[int, int, int], float]) -> ColourModel:
+    """An arm colour model giving each listed RGB colour its log-odds and every other colour -5."""
+    log_odds = np.full(LUMA_BINS * 32 * 32, -5.0, np.float32)
+    for rgb, value in scores.items():
+        log_odds[colour_bins(np.array([rgb], np.uint8), 32)[0]] = value
+    return ColourModel(log_odds, 32)
+
+
+class _OneFrameVideo:
+    """A VideoSource stand-in whose every frame is ``frame``."""
+
+    def __init__(self, frame: Frame, arm_colours: ColourModel | None) -> None:
+        self._frame, self.arm_colours = frame, arm_colours
+
+    def frame(self, t: int) -> Frame:
+        return self._frame
+
+
+def test_the_hand_is_told_from_the_object_by_colour():
+    skin, finger, red, lit = (200, 150, 120), (150, 100, 80), (180, 30, 30), (230, 170, 160)
+    arm_model = _arm_colours({skin: 2.0, finger: 1.0, red: -3.0, lit: 1.0})
+    rgb = np.zeros((H, W, 3), np.uint8)
+    arm = np.zeros((H, W), bool)
+    arm[20:30, 40:44] = True  # the arm mask: skin, and a finger it caught
+    rgb[20:30, 40:44] = skin
+    rgb[28:30, 40:44] = finger
+    candidate = np.zeros((H, W), bool)
+    candidate[18:32, 28:40] = True  # the object (red, its lit corner) and fingers the arm mask missed
+    rgb[18:32, 28:40] = red
+    rgb[18:21, 28:31] = lit
+    rgb[22:28, 34:40] = finger  # as common in the seed as in the arm mask: without the seed's cleaning, the object's
+    rgb[2:5, 40:44] = finger  # finger-coloured, but further than hand_reach_px from the arm
+    frame = Frame(depth=None, arm=arm, candidate=candidate, distance=None, camera=None, rgb=rgb)
+    seed = TrackSeed(id=0, start=0, end=3, best_frame=1, mask=candidate)
+    tracker = _tracker(hand_reach_px=6, hand_arm_log_odds=0.5, hand_log_odds=0.0)
+    colours = tracker._hand_colours(_OneFrameVideo(frame, arm_model), seed)
+    hand = tracker._hand(frame, colours)
+    expected = np.zeros((H, W), bool)
+    expected[22:28, 34:40] = True  # arm-coloured (1.0 > 0.5) and, against the seed's non-arm-coloured pixels, the hand's
+    expected[20:30, 40:44] = True  # the arm mask's own pixels (no object's anyway)
+    assert (hand == expected).all()
+    # the lit corner is arm-coloured too, but the arm mask never shows it: as much the object's as the hand's (0)
+    assert not hand[18:21, 28:31].any()
+    assert tracker._hand_colours(_OneFrameVideo(frame, None), seed) is None  # no arm colour model (gt, onnx)
+    assert not tracker._hand(frame, None).any()
+
+
+def test_what_the_hand_holds_is_at_the_hands_depth():
+    rgb, truth = _colour_case()
+    colours = learn_object_colours(rgb, truth, np.zeros_like(truth), (2, 4), bins=32)
+    arm = np.zeros_like(truth)
+    arm[3:9, 10:12] = True  # the hand, right of the square, at 0.5 m
+    depth = np.full(truth.shape, 2.0, np.float32)  # a wall behind, off the initial scene like the held object
+    depth[arm] = 0.5
+    depth[truth] = 0.6
+    frame = rgb.copy()
+    frame[9:14, 10:14] = frame[5, 5]  # object-coloured wall right below the hand
+    moved_everywhere = np.full(truth.shape, 1.0, np.float16)
+    f = Frame(depth=depth, arm=arm, candidate=np.zeros_like(truth), distance=moved_everywhere, camera=None, rgb=frame)
+    tracker = _tracker(arm_dilation_px=0, held_reach_px=2, colour_min_log_odds=0.5, min_mask_px=1, hand_band=1.0)
+    wall = np.zeros_like(truth)
+    wall[9:14, 10:14] = True
+    assert (tracker._held(f, colours) == truth).all()  # the wall, 1.5 m behind the hand, is not held
+    assert (_tracker(arm_dilation_px=0, held_reach_px=2, colour_min_log_odds=0.5, min_mask_px=1, hand_band=1.0, held_depth_m=2.0)._held(f, colours) == truth | wall).all()
+
+
 # ------------------------------------------------------------------ resting places from per-point view states
 # states: rows are frames in time order, columns points; 1 seen on the point, -1 seen through it, 0 not seen
 
@@ -316,6 +383,7 @@ class _Scene:
 
     K, num_frames, h, w, chunk, fps = K, T, H, W, 16, FPS
     table_plane = None  # no table under the wall scene
+    arm_colours = None  # no arm, no arm colour model
 
     def __init__(self) -> None:
         self.cameras = np.stack([_camera(t) for t in range(T)])
