@@ -529,10 +529,12 @@ class TrackingParams(Section):
     IoU on the mug's frames that were empty)."""
 
     held_depth_m: float = Field(0.25, gt=0)
-    """Held pieces lie within this many metres in depth of the hand's median depth (its fingertip rows): the
-    background is off the initial scene too where the static phase never saw it, and object-coloured walls
-    joined the hand's piece (paper-2 s1's sugar box: 12716 background pixels a frame in its masks; interaction
-    IoU 0.086 -> 0.327, its tomato can 0.343 -> 0.778). 0.15 cut twice s0's brick (0.860 -> 0.803)."""
+    """Held pieces and the candidate's pixels in an interaction frame lie within this many metres in depth of
+    the hand's median depth (its fingertip rows): the background is off the initial scene too where the static
+    phase never saw it, and object-coloured walls joined the hand's piece (paper-2 s1's sugar box: 12716
+    background pixels a frame in its masks; interaction IoU 0.086 -> 0.327, its tomato can 0.343 -> 0.778),
+    and candidate blobs took in the wall (paper-1 s1's mustard bottle: 3165 background pixels a frame in its
+    candidates; 0.610 -> 0.814). 0.15 cut twice s0's brick (0.860 -> 0.803)."""
 
     hand_band: float = Field(0.5, gt=0, le=1)
     """Held pieces touch the hand: the arm's rows in the top this-fraction of its vertical extent (the arm

@@ -923,7 +923,11 @@ class GeometricTracker:
         by the tracked model's mask where the two agree (it covers what the candidate misses: parts resting
         on the hand, missing depth). They disagree when tracking drifted; the candidate is then kept alone."""
         p = self.params
-        cand = frame.candidate & ~_dilate(frame.arm, p.arm_dilation_px)
+        arm = _dilate(frame.arm, p.arm_dilation_px)
+        cand = frame.candidate & ~arm
+        at_hand = self._at_hand_depth(frame, fingertip_mask(arm, p.hand_band))
+        if at_hand is not None:
+            cand &= at_hand
         n = int(cand.sum())
         if mask is None:
             return cand if n >= p.min_mask_px else None
@@ -949,6 +953,16 @@ class GeometricTracker:
         out[view.box] = near | (no_depth & (np.isfinite(view.rendered) | filled))
         return out, False
 
+    def _at_hand_depth(self, frame: Frame, hand: np.ndarray) -> np.ndarray | None:
+        """(h,w) bool: pixels within ``held_depth_m`` in depth of the median depth of the ``hand`` pixels (what the
+        hand holds is at its depth; the wall behind it is off the initial scene too); None when the hand has no
+        depth."""
+        depth = frame.depth[hand & np.isfinite(frame.depth)]
+        if not depth.size:
+            return None
+        with np.errstate(invalid="ignore"):
+            return np.abs(frame.depth - np.median(depth)) <= self.params.held_depth_m
+
     def _held(self, frame: Frame, colours: ColourModel) -> np.ndarray | None:
         """An interaction frame's mask from colour alone (:func:`held_by_colour`); None when it is too small."""
         p = self.params
@@ -956,10 +970,9 @@ class GeometricTracker:
         hand = fingertip_mask(arm, p.hand_band)
         with np.errstate(invalid="ignore"):
             moved = np.asarray(frame.distance, np.float32) >= self.rho_m
-            hand_depth = frame.depth[hand & np.isfinite(frame.depth)]
-            if hand_depth.size:
-                # what the hand holds is at the hand's depth: the wall behind it is off the initial scene too
-                moved &= np.abs(frame.depth - np.median(hand_depth)) <= p.held_depth_m
+        at_hand = self._at_hand_depth(frame, hand)
+        if at_hand is not None:
+            moved &= at_hand
         mask = held_by_colour(frame.rgb, moved, arm, hand, colours, p.held_reach_px, p.colour_min_log_odds)
         return mask if mask.sum() >= p.min_mask_px else None
 

@@ -247,6 +247,11 @@ def test_what_the_hand_holds_is_at_the_hands_depth():
     wall[9:14, 10:14] = True
     assert (tracker._held(f, colours) == truth).all()  # the wall, 1.5 m behind the hand, is not held
     assert (_tracker(arm_dilation_px=0, held_reach_px=2, colour_min_log_odds=0.5, min_mask_px=1, hand_band=1.0, held_depth_m=2.0)._held(f, colours) == truth | wall).all()
+    # the candidate blob at the fingertips can take in the unseen wall too: it keeps the hand's depth
+    f.candidate = truth | wall
+    assert (tracker._with_candidate(f, None) == truth).all()
+    f.depth = np.where(arm, np.nan, depth).astype(np.float32)  # a hand without depth: nothing to compare with
+    assert (tracker._with_candidate(f, None) == truth | wall).all()
 
 
 # ------------------------------------------------------------------ resting places from per-point view states
