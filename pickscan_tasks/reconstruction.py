@@ -181,7 +181,13 @@ def register(source, target, init: np.ndarray, params: ReconstructionParams) -> 
         kernel = reg.TukeyLoss(scale * params.icp_robust_m)
         distance = scale * params.icp_max_correspondence_m
         if params.icp_method == "colored" and source.has_colors() and target.has_colors():
-            result = reg.registration_colored_icp(source, target, distance, T, reg.TransformationEstimationForColoredICP(lambda_geometric=0.968, kernel=kernel), criteria)
+            try:
+                result = reg.registration_colored_icp(source, target, distance, T, reg.TransformationEstimationForColoredICP(lambda_geometric=0.968, kernel=kernel), criteria)
+            except RuntimeError as exc:
+                # coloured ICP raises where point-to-plane returns fitness 0: nothing of the source within reach
+                if "No correspondences" not in str(exc):
+                    raise
+                return np.asarray(init, np.float64).copy(), 0.0, 0.0
         else:
             result = reg.registration_icp(source, target, distance, T, reg.TransformationEstimationPointToPlane(kernel), criteria)
         T = np.asarray(result.transformation)

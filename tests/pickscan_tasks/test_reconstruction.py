@@ -18,6 +18,7 @@ from pickscan_tasks.reconstruction import (
     reconstruct_object,
     refined_object_poses,
     reference_frame,
+    register,
     select_frames,
     Track,
 )
@@ -247,3 +248,19 @@ def test_fusable_mask_removes_the_dilated_arm_the_rim_and_depthless_pixels():
     expected[2:7, 6] = False  # columns 6..8 of rows 2..6 are within 2 px of the arm pixel
     expected[4, 2] = False
     np.testing.assert_array_equal(m, expected)
+
+
+@pytest.mark.parametrize("method", ["point_to_plane", "colored"])
+def test_registration_with_nothing_within_reach_fails_without_raising(method):
+    import open3d as o3d
+
+    rng = np.random.default_rng(0)
+    clouds = []
+    for offset in (0.0, 1.0):  # a metre apart, far beyond the correspondence distance
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rng.uniform(-0.05, 0.05, (200, 3)) + offset))
+        cloud.colors = o3d.utility.Vector3dVector(rng.uniform(0, 1, (200, 3)))
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.02, max_nn=30))
+        clouds.append(cloud)
+    T, fitness, rmse = register(clouds[0], clouds[1], np.eye(4), ReconstructionParams(icp_method=method))
+    assert fitness == 0.0 and rmse == 0.0
+    np.testing.assert_allclose(T, np.eye(4))  # the start is kept
