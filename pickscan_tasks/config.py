@@ -608,7 +608,14 @@ class ReconstructionParams(Section):
     """Pixels deeper than this are not used (a held object is within arm's length)."""
 
     icp_method: Literal["point_to_plane", "colored"] = "point_to_plane"
-    """Frame-to-model registration: Open3D tensor point-to-plane ICP, or coloured ICP (geometry + photometric)."""
+    """Frame-to-model registration: Open3D point-to-plane ICP, or coloured ICP (geometry + photometric; the
+    texture pins what the shape leaves free, a mug's turn about its axis). Measured 2026-12-17 with
+    ``benchmarks/reconstruction.py`` (true masks and tracker poses, one run each, same stores), median pose
+    error point-to-plane -> coloured: paper-1 s0 mug 1.88 -> 1.15 deg, brick 0.97 -> 0.98, mustard 2.08 ->
+    2.18; twice s0 mug 1.44 -> 1.60, brick 0.80 -> 0.77; paper-2 s0 sugar box 1.90 -> 1.77, tomato can 2.47 ->
+    2.01, bowl 1.56 -> 1.52 (mean 1.64 -> 1.50); mean chamfer 0.322 -> 0.320, 0.241 -> 0.249, 0.458 -> 0.439 cm.
+    Not the default: on the reconstruction test's synthetic box (flat-coloured faces) its mesh is no longer
+    closed, and two objects still miss 2 degrees either way."""
 
     icp_max_correspondence_m: float = Field(0.01, gt=0)
     """ICP correspondence distance: the start pose (the tracker's) is within about a centimetre."""
