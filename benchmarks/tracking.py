@@ -20,6 +20,15 @@ every surviving object's masks with the ground truth and prints the figures of i
 With ``--runs`` nothing is run: the run folders ``RUNS/<scan>/<method>/`` that `pickscan eval` or `pickscan
 benchmark` left are scored as they are (scans without one are skipped), speeds being those recorded when the
 tracking was computed.
+
+With ``--runs`` and ``--retrack`` each surviving object is tracked again by this checkout's tracker, alone and
+read-only, from its run's discovery outputs (seed, camera poses, arm, candidates), with the default tracking
+parameters and ``--set tracking.KEY=VALUE`` overrides, in a few minutes instead of the hours a new benchmark
+takes (any code change invalidates its cached discovery). Duplicate suppression is not redone: where a track
+was suppressed, the survivor's take-over of its frames is missing (the scan's line says so). Speeds are then
+those of one object at a time on an otherwise idle core.
+
+    .venv/bin/python benchmarks/tracking.py /tmp/bench --runs RESULTS/runs --retrack [--set tracking.hand_arm_log_odds=1.0]
 """
 
 from __future__ import annotations
@@ -37,7 +46,9 @@ import numpy as np
 import zarr
 
 from flows.evaluate import find_scans
+from pickscan_tasks.config import PickScanConfig, load_config
 from storage.ground_truth import GroundTruth
+from storage.store import ScanStore
 
 #: A true object is visible in a frame when it covers at least this many pixels.
 MIN_VISIBLE_PX = 100
@@ -102,17 +113,44 @@ def evaluate_object(mask: zarr.Array, gt: GroundTruth, k: int, chunk: int = 128)
     }
 
 
-def evaluate(scan_dir: Path, run_dir: Path) -> dict:
+def retrack(run_dir: Path, object_id: int, config: PickScanConfig) -> tuple[np.ndarray, dict]:
+    """Track object ``object_id`` of a run again with this checkout's tracker, alone, reading the run's store
+    only: its (T,h,w) bool masks and the tracker's statistics."""
+    from pickscan_tasks.tracking import TrackSeed, VideoSource, make_tracker, read_seeds
+
+    store = ScanStore.open(run_dir / "scan.zarr", mode="r")
+    seed = next(s for s in read_seeds(store, "oracle_seeds" if "oracle_seeds" in store.root else "best_frames") if s["id"] == object_id)
+    array, index = seed["mask"]
+    track_seed = TrackSeed(**{k: seed[k] for k in ("id", "start", "end", "best_frame")}, mask=np.asarray(store.root[array][index], dtype=bool))
+    masks = np.zeros((store.num_frames, *store.frame_size), bool)
+
+    def write(a: int, m: np.ndarray) -> None:
+        masks[a : a + len(m)] = m
+
+    tracker = make_tracker(config.tracking, config.moving.rho_m)
+    tracker.track(VideoSource(store), track_seed, write)
+    return masks, getattr(tracker, "stats", {})
+
+
+def evaluate(scan_dir: Path, run_dir: Path, retrack_with: PickScanConfig | None = None) -> dict:
+    """Score the surviving tracks of ``run_dir`` against the scan's ground truth; with ``retrack_with``, tracks
+    made again by :func:`retrack` with that configuration instead of the stored ones."""
     gt = GroundTruth.open(scan_dir / "gt.zarr")
     store = zarr.open_group(str(run_dir / "scan.zarr"), mode="r")
     records = json.loads((run_dir / "objects.json").read_text())["objects"]
     interactions = {r["id"]: (r["start"], r["end"]) for r in records}
     stats = {s["id"]: s for s in store["objects"].attrs["tracking"]}
+    masks = {r["id"]: store["objects"][str(r["id"])]["mask"] for r in records}
+    if retrack_with is not None:
+        for r in records:
+            if not r["suppressed"]:
+                masks[r["id"]], stats[r["id"]] = retrack(run_dir, r["id"], retrack_with)
+        stats = {i: stats[i] for i in masks if not next(r for r in records if r["id"] == i)["suppressed"]}
     survivors, taken, duplicates = [], set(), 0
     for r in records:
         if r["suppressed"]:
             continue
-        k = match_object(r, store["objects"][str(r["id"])]["mask"], interactions, gt)
+        k = match_object(r, masks[r["id"]], interactions, gt)
         fps = stats[r["id"]].get("frames_per_s")
         cpu_fps = stats[r["id"]].get("frames_per_cpu_s")
         if k is None:
@@ -120,7 +158,7 @@ def evaluate(scan_dir: Path, run_dir: Path) -> dict:
             continue
         duplicates += k in taken
         taken.add(k)
-        survivors.append({"id": r["id"], "object": gt.object_names[k], "fps": fps, "cpu_fps": cpu_fps, **evaluate_object(store["objects"][str(r["id"])]["mask"], gt, k)})
+        survivors.append({"id": r["id"], "object": gt.object_names[k], "fps": fps, "cpu_fps": cpu_fps, **evaluate_object(masks[r["id"]], gt, k)})
     handled = {int(k) for k in gt.interactions[:, 0].tolist()}
     timings = json.loads((run_dir / "timings.json").read_text())
     return {
@@ -133,6 +171,7 @@ def evaluate(scan_dir: Path, run_dir: Path) -> dict:
         "fps_per_object": [stats[i]["frames_per_s"] for i in sorted(stats)],
         "cpu_fps_per_object": [stats[i]["frames_per_cpu_s"] for i in sorted(stats)],
         "tracking_s": timings.get("objects", {}).get("compute_s"),
+        "suppressed": sum(bool(r["suppressed"]) for r in records),
     }
 
 
@@ -144,7 +183,11 @@ def main() -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], help="passed to pickscan run")
     parser.add_argument("--runs", type=Path, default=None, help="score existing run folders RUNS/<scan>/<method>/ instead of running")
     parser.add_argument("--method", default="ours", help="with --runs: which method's folders")
+    parser.add_argument("--retrack", action="store_true", help="with --runs: track the survivors again with this checkout's tracker (--set applies to it)")
     args = parser.parse_args()
+    if args.retrack and args.runs is None:
+        parser.error("--retrack needs --runs")
+    retrack_with = load_config(None, args.overrides) if args.retrack else None
     out = args.out or args.dataset.parent / f"{args.dataset.name}-runs"
     if args.runs is not None:
         out = args.out or args.runs
@@ -164,7 +207,7 @@ def main() -> None:
             if measured["rc"] != 0:
                 print(f"{scan.name:<14} FAILED: {measured['stderr'].strip().splitlines()[-1:]}")
                 continue
-        r = evaluate(scan, run_dir)
+        r = evaluate(scan, run_dir, retrack_with)
         rows.append((scan.name, r))
         for s in r["survivors"]:
             if s["object"] is None:
@@ -172,7 +215,7 @@ def main() -> None:
                 continue
             f = s["fps"]
             print(f"{scan.name:<14} {s['id']:>3} {s['object']:<16} {s['iou_interaction']:>9.3f} {s['iou_visible']:>7.3f} {s['interaction_frames']:>5}/{s['visible_frames']:<5} {s['wrong_frames']:>5} {'' if f is None else f'{f:.0f}':>6} {s['cpu_fps']:>7.0f}")
-        print(f"{scan.name:<14} objects {r['objects']}, survivors {len(r['survivors'])}, surviving duplicates {r['duplicates']}, unmatched {r['unmatched']}, handled objects missed {r['missed']}; frames/s per object median {statistics.median(r['fps_per_object']) if r['fps_per_object'] else float('nan'):.0f}")
+        print(f"{scan.name:<14} objects {r['objects']}, survivors {len(r['survivors'])}, surviving duplicates {r['duplicates']}, unmatched {r['unmatched']}, handled objects missed {r['missed']}; frames/s per object median {statistics.median(r['fps_per_object']) if r['fps_per_object'] else float('nan'):.0f}" + (" (retracked alone: the suppressed tracks' take-over is missing)" if retrack_with is not None and r["suppressed"] else ""))
     if not rows:
         return
     matched = [s for _, r in rows for s in r["survivors"] if s["object"] is not None]
