@@ -116,20 +116,18 @@ def evaluate_object(mask: zarr.Array, gt: GroundTruth, k: int, chunk: int = 128)
 def retrack(run_dir: Path, object_id: int, config: PickScanConfig) -> tuple[np.ndarray, dict]:
     """Track object ``object_id`` of a run again with this checkout's tracker, alone, reading the run's store
     only: its (T,h,w) bool masks and the tracker's statistics."""
-    from pickscan_tasks.tracking import TrackSeed, VideoSource, make_tracker, read_seeds
+    from pickscan_tasks.oracle import STEP as ORACLE_STEP
+    from pickscan_tasks.tracking import read_seeds, track_seed_record
 
     store = ScanStore.open(run_dir / "scan.zarr", mode="r")
-    seed = next(s for s in read_seeds(store, "oracle_seeds" if "oracle_seeds" in store.root else "best_frames") if s["id"] == object_id)
-    array, index = seed["mask"]
-    track_seed = TrackSeed(**{k: seed[k] for k in ("id", "start", "end", "best_frame")}, mask=np.asarray(store.root[array][index], dtype=bool))
+    seed = next(s for s in read_seeds(store, ORACLE_STEP if ORACLE_STEP in store.root else "best_frames") if s["id"] == object_id)
     masks = np.zeros((store.num_frames, *store.frame_size), bool)
 
     def write(a: int, m: np.ndarray) -> None:
         masks[a : a + len(m)] = m
 
-    tracker = make_tracker(config.tracking, config.moving.rho_m)
-    tracker.track(VideoSource(store), track_seed, write)
-    return masks, getattr(tracker, "stats", {})
+    _, stats = track_seed_record(store, seed, config.tracking, config.moving.rho_m, write)
+    return masks, stats
 
 
 def evaluate(scan_dir: Path, run_dir: Path, retrack_with: PickScanConfig | None = None) -> dict:
@@ -142,10 +140,9 @@ def evaluate(scan_dir: Path, run_dir: Path, retrack_with: PickScanConfig | None 
     stats = {s["id"]: s for s in store["objects"].attrs["tracking"]}
     masks = {r["id"]: store["objects"][str(r["id"])]["mask"] for r in records}
     if retrack_with is not None:
-        for r in records:
-            if not r["suppressed"]:
-                masks[r["id"]], stats[r["id"]] = retrack(run_dir, r["id"], retrack_with)
-        stats = {i: stats[i] for i in masks if not next(r for r in records if r["id"] == i)["suppressed"]}
+        retracked = {r["id"]: retrack(run_dir, r["id"], retrack_with) for r in records if not r["suppressed"]}
+        masks.update({i: m for i, (m, _) in retracked.items()})
+        stats = {i: s for i, (_, s) in retracked.items()}  # the survivors' speeds only: nothing else ran
     survivors, taken, duplicates = [], set(), 0
     for r in records:
         if r["suppressed"]:

@@ -1178,6 +1178,16 @@ def begin_objects_task(seeds_ref: StoreRef, params: TrackingParams, fingerprint:
     return seeds
 
 
+def track_seed_record(store: ScanStore, seed: dict, params: TrackingParams, rho_m: float, write_masks: Callable[[int, np.ndarray], None]) -> tuple[np.ndarray, dict]:
+    """Track one object of ``store`` from ``seed`` (a record of :func:`read_seeds`), handing its masks to
+    ``write_masks`` (as :meth:`MaskTracker.track`); its (T,4,4) object-to-world poses and the tracker's statistics."""
+    array, index = seed["mask"]
+    track_seed = TrackSeed(**{k: seed[k] for k in ("id", "start", "end", "best_frame")}, mask=np.asarray(store.root[array][index], dtype=bool))
+    tracker = make_tracker(params, rho_m)
+    poses = tracker.track(VideoSource(store), track_seed, write_masks)
+    return poses, getattr(tracker, "stats", {})
+
+
 @task(name="track-object", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
 def track_object_task(store_path: str, seed: dict, params: TrackingParams, rho_m: float, fingerprint: str) -> dict:
     """Track one object (a record of :func:`read_seeds`); write ``objects/<id>/mask`` and ``objects/<id>/poses``;
@@ -1189,12 +1199,9 @@ def track_object_task(store_path: str, seed: dict, params: TrackingParams, rho_m
     def write(a: int, m: np.ndarray) -> None:
         masks[a : a + len(m)] = m
 
-    array, index = seed["mask"]
-    track_seed = TrackSeed(**{k: seed[k] for k in ("id", "start", "end", "best_frame")}, mask=np.asarray(store.root[array][index], dtype=bool))
-    tracker = make_tracker(params, rho_m)
-    poses = tracker.track(VideoSource(store), track_seed, write)
+    poses, stats = track_seed_record(store, seed, params, rho_m, write)
     g["poses"][...] = poses
-    return {"id": seed["id"], **getattr(tracker, "stats", {})}
+    return {"id": seed["id"], **stats}
 
 
 def _responsible(members: list[dict], t: np.ndarray) -> np.ndarray:

@@ -299,20 +299,19 @@ def share_input(source: Path, target: Path) -> None:
     ScanStore.open(source, mode="r")  # a store, its input complete
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.parent / f".{target.name}.partial-{uuid.uuid4().hex[:12]}"
+    def link_chunk(src: str, dst: str) -> None:
+        if Path(src).name == "zarr.json":
+            shutil.copy2(src, dst)
+            return
+        try:
+            os.link(src, dst)
+        except OSError:  # another file system (or one without hard links)
+            shutil.copy2(src, dst)
+
     try:
         tmp.mkdir()
         shutil.copy2(source / "zarr.json", tmp / "zarr.json")
-        for path in sorted((source / INPUT_GROUP).rglob("*")):
-            dest = tmp / path.relative_to(source)
-            if path.is_dir():
-                dest.mkdir(parents=True, exist_ok=True)
-            elif path.name == "zarr.json":
-                shutil.copy2(path, dest)
-            else:
-                try:
-                    os.link(path, dest)
-                except OSError:  # another file system (or one without hard links)
-                    shutil.copy2(path, dest)
+        shutil.copytree(source / INPUT_GROUP, tmp / INPUT_GROUP, copy_function=link_chunk)
         replace_directory(tmp, target)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
