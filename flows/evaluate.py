@@ -22,7 +22,7 @@ from pickscan_tasks.oracle import STEP as ORACLE_STEP
 from pickscan_tasks.oracle import oracle_seeds_task
 from pickscan_tasks.results_tables import results_markdown, write_csv
 from storage.capture import default_workers
-from storage.errors import ScanInputError, disk_full
+from storage.errors import ScanInputError, disk_full, require_free_space
 from storage.ground_truth import GroundTruth
 from storage.mesh_io import TexturedMesh
 from storage.store import ScanStore, share_input
@@ -39,6 +39,41 @@ def reconstruction_chamfer_m(recon: TexturedMesh, truth: TexturedMesh) -> float:
 
 #: The chamfer measure used by every evaluation.
 CHAMFER_M: ChamferFn = reconstruction_chamfer_m
+
+
+#: Disk a run writes per depth pixel of its capture's frames (bytes; × frames × height × width), measured on
+#: paper-2 s1 at e90ba90 (4943 frames of 192×256, three objects, every stage): the first method's run of a scan,
+#: which ingests the capture (2.24 GB), and each further method's, which shares that ingest (0.75 GB).
+FIRST_RUN_BYTES_PER_PIXEL = 9.22
+SHARED_RUN_BYTES_PER_PIXEL = 3.08
+
+
+def pending_runs_bytes(pixels: dict[str, int], methods: tuple[str, ...], runs: Path) -> int:
+    """The disk (bytes) an evaluation is still to write into ``runs/<scene>/<method>/``, estimated.
+
+    Args:
+        pixels: for each scene, its frames × depth height × depth width.
+        methods: the methods to run on every scene.
+        runs: the evaluation's run folder.
+
+    A run whose ``timings.json`` exists is finished and costs nothing (a cached rerun writes nothing new); a
+    scene's first run costs :data:`FIRST_RUN_BYTES_PER_PIXEL` unless another of its runs has finished, every
+    other run :data:`SHARED_RUN_BYTES_PER_PIXEL`.
+    """
+    total = 0.0
+    for scene, n in pixels.items():
+        done = [(Path(runs) / scene / m / "timings.json").is_file() for m in methods]
+        pending = done.count(False)
+        if pending:
+            first = 0 if any(done) else 1
+            total += n * (first * FIRST_RUN_BYTES_PER_PIXEL + (pending - first) * SHARED_RUN_BYTES_PER_PIXEL)
+    return int(total)
+
+
+def scan_pixels(scan_dir: Path) -> int:
+    """Frames × depth height × depth width of a scan folder's capture, read from its ground truth."""
+    truth = GroundTruth.open(Path(scan_dir) / "gt.zarr")
+    return truth.num_frames * int(np.prod(truth.instance.shape[1:]))
 
 
 def is_scan_folder(path: Path) -> bool:
@@ -143,6 +178,7 @@ def evaluate(dataset: Path, out: Path, methods: tuple[str, ...] = METHODS, confi
         raise ScanInputError("--until", f"stage {until!r} is not available; choose one of {', '.join(STAGES)}")
     scans = find_scans(dataset, only)
     out = Path(out)
+    require_free_space(out, pending_runs_bytes({s.name: scan_pixels(s) for s in scans}, methods, out / "runs"), f"evaluating {len(scans)} scan(s) with {len(methods)} method(s)")
     out.mkdir(parents=True, exist_ok=True)
     rows, object_rows = [], []
     for scan_dir in scans:

@@ -40,3 +40,16 @@ def disk_full(exc: BaseException | None) -> OSError | None:
             return exc
         exc = exc.__cause__ or exc.__context__
     return None
+
+
+def require_free_space(path: Path, needed_bytes: int, what: str) -> None:
+    """Refuse, with a one-line :class:`ScanInputError` naming ``path``, to start ``what`` when it is estimated to
+    write more than the free space of the file system that holds ``path`` (or its nearest existing parent)."""
+    import shutil
+
+    place = Path(path).resolve()
+    while not place.exists():
+        place = place.parent
+    free = shutil.disk_usage(place).free
+    if needed_bytes > free:
+        raise ScanInputError(path, f"{what} needs about {needed_bytes / 1e9:.1f} GB of disk and {free / 1e9:.1f} GB are free: free some, or make it smaller (fewer scans or methods)")

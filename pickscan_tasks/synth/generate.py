@@ -280,17 +280,33 @@ def _generate_into(cfg: SceneConfig, tmp: Path, progress, workers: int | None) -
         return _generate_with(cfg, tmp, progress, pool)
 
 
-def _generate_with(cfg: SceneConfig, tmp: Path, progress, pool: OrderedMap | None) -> SynthResult:
-    seeds = np.random.SeedSequence(cfg.seed).spawn(6)
-    rng_place, rng_room, rng_plan, rng_vio, rng_imu = (np.random.default_rng(s) for s in seeds[:5])
+#: The capture's random streams, spawned from ``cfg.seed``: placement, room, handling plan, VIO, IMU, sensor bank.
+_STREAMS = 6
+
+
+def _plan(cfg: SceneConfig, seeds: list[np.random.SeedSequence]) -> tuple[list[SceneObject], Script, int]:
+    """The scene's objects placed on the table, its handling script and its frame count T (the script's
+    duration at ``cfg.fps``, capped by ``cfg.max_frames``). Each uses its own stream of ``seeds``, so planning
+    alone gives what a full generation plans."""
     objs = load_objects(cfg)
-    place_objects(cfg, objs, rng_place)
-    room = build_room(cfg, rng_room)
-    script: Script = plan_script(cfg, objs, rng_plan)
+    place_objects(cfg, objs, np.random.default_rng(seeds[0]))
+    script = plan_script(cfg, objs, np.random.default_rng(seeds[2]))
+    T = int(np.floor(script.duration * float(cfg.fps))) + 1
+    return objs, script, T if cfg.max_frames is None else min(T, cfg.max_frames)
+
+
+def planned_frames(cfg: SceneConfig) -> int:
+    """The number of frames :func:`generate` writes for ``cfg``, without rendering (loads the object meshes
+    and plans the handling: about a second)."""
+    return _plan(cfg, np.random.SeedSequence(cfg.seed).spawn(_STREAMS))[2]
+
+
+def _generate_with(cfg: SceneConfig, tmp: Path, progress, pool: OrderedMap | None) -> SynthResult:
+    seeds = np.random.SeedSequence(cfg.seed).spawn(_STREAMS)
+    objs, script, T = _plan(cfg, seeds)
+    room = build_room(cfg, np.random.default_rng(seeds[1]))
+    rng_vio, rng_imu = np.random.default_rng(seeds[3]), np.random.default_rng(seeds[4])
     fps = float(cfg.fps)
-    T = int(np.floor(script.duration * fps)) + 1
-    if cfg.max_frames is not None:
-        T = min(T, cfg.max_frames)
     times = np.arange(T) / fps
     W, H = cfg.rgb_size
     dw, dh = cfg.depth_size

@@ -7,6 +7,7 @@ import csv
 import itertools
 import json
 import math
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -15,8 +16,8 @@ import numpy as np
 import pytest
 import zarr
 
-from flows.benchmark import benchmark_plan, generate_scan, parse_plan
-from flows.evaluate import evaluate, find_scans, method_config
+from flows.benchmark import benchmark, benchmark_disk_bytes, benchmark_plan, generate_scan, parse_plan
+from flows.evaluate import evaluate, find_scans, method_config, pending_runs_bytes
 from pickscan_tasks.config import PickScanConfig
 from pickscan_tasks.tracking import camera_points
 from storage.errors import ScanInputError
@@ -298,3 +299,22 @@ def test_find_scans_skips_hidden_leftovers_and_honours_only(tmp_path):
     assert [p.name for p in find_scans(tmp_path, ("b-s0",))] == ["b-s0"]
     with pytest.raises(ScanInputError, match="holds no scan folder"):
         find_scans(tmp_path / "not-a-scan")
+
+
+def test_pending_runs_bytes_counts_unfinished_runs_and_one_ingest_per_scene(tmp_path):
+    (tmp_path / "a" / "ours").mkdir(parents=True)
+    (tmp_path / "a" / "ours" / "timings.json").write_text("{}")
+    (tmp_path / "b" / "ours").mkdir(parents=True)  # started, not finished: still to write
+    # a: oracle-mask shares ours' ingest, 100 px x 3.08; b: a first run 10 x 9.22 and a shared one 10 x 3.08
+    assert pending_runs_bytes({"a": 100, "b": 10}, ("ours", "oracle-mask"), tmp_path) == 431
+    assert pending_runs_bytes({"a": 100}, ("ours",), tmp_path) == 0
+
+
+def test_benchmark_without_the_disk_it_needs_is_refused_before_generating(tmp_path, monkeypatch):
+    out = tmp_path / "bench"
+    # tiny at 40 frames of 96x128: a scan of 491 520 px x 9.61 and the oracle's first run x 9.22
+    assert benchmark_disk_bytes(out, [("tiny", 3)], 40, ("oracle-mask",)) == 4723507 + 4531814
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10**9, 10**9 - 9_000_000, 9_000_000))
+    with pytest.raises(ScanInputError, match=r"bench: the benchmark \(1 scan\(s\), 1 method\(s\)\) needs about 0.0 GB of disk and 0.0 GB are free"):
+        benchmark.fn(out, [("tiny", 3)], frames=40, methods=("oracle-mask",))
+    assert not out.exists()
