@@ -28,7 +28,8 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-from pickscan_tasks.metrics import masks_iou, match_intervals, trajectory_errors
+from pickscan_tasks.masks import masks_iou
+from pickscan_tasks.metrics import match_intervals, trajectory_errors
 from flows.evaluate import find_scans
 from storage.ground_truth import GroundTruth
 

@@ -42,7 +42,7 @@ class _Steps:
         self.timings: dict[str, dict] = {}
 
     def __call__(self, task, group: str, refs: tuple[StoreRef, ...], *params) -> StoreRef:
-        fingerprint = step_fingerprint(group, *[r.fingerprint for r in refs], *params)
+        fingerprint = step_fingerprint(group, task.fn.__module__, *[r.fingerprint for r in refs], *params)
         current = ScanStore.open(Path(self.store), mode="r").step_is_complete(group, fingerprint)
         started = time.perf_counter()
         state = task.with_options(refresh_cache=not current)(*refs, *params, fingerprint=fingerprint, return_state=True)
@@ -55,7 +55,7 @@ class _Steps:
         step ``seeds_ref`` (discovery's ``best_frames`` or the oracle's ``oracle_seeds``), every object is tracked
         by its own (mapped, parallel) task through the video of the steps up to ``candidates`` (poses, moving
         distance, arm and candidate masks), then duplicates are suppressed and the group completed."""
-        fingerprint = step_fingerprint(OBJECTS_GROUP, seeds_ref.fingerprint, candidates.fingerprint, params, rho_m)
+        fingerprint = step_fingerprint(OBJECTS_GROUP, track_object_task.fn.__module__, seeds_ref.fingerprint, candidates.fingerprint, params, rho_m)
         current = ScanStore.open(Path(self.store), mode="r").step_is_complete(OBJECTS_GROUP, fingerprint)
         started = time.perf_counter()
         fresh = {"refresh_cache": not current}

@@ -70,7 +70,7 @@ def prefect_api_url() -> str:
 
 def object_fingerprint(objects_ref: StoreRef, object_id: str, run_dir: str, params: ReconstructionParams) -> str:
     """Fingerprint of one object's reconstruction: the tracking output, the object, the run folder, the parameters."""
-    return step_fingerprint(f"{RECONSTRUCTION_GROUP}/objects/{object_id}", objects_ref.fingerprint, object_id, run_dir, params)
+    return step_fingerprint(f"{RECONSTRUCTION_GROUP}/objects/{object_id}", reconstruct_object_task.fn.__module__, objects_ref.fingerprint, object_id, run_dir, params)
 
 
 def _is_current(store: ScanStore, run_dir: Path, object_id: str, fingerprint: str) -> bool:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -15,17 +16,62 @@ from pydantic import BaseModel, ConfigDict
 
 from storage.store import ScanStore
 
-def _code_fingerprint() -> str:
-    """Hash of every source file of the algorithm and storage packages. Prefect's TASK_SOURCE sees only a task
-    function's own text, not the helpers it calls; this makes any code change invalidate cached steps."""
-    from storage.fingerprint import fingerprint_paths
-
-    root = Path(__file__).resolve().parent.parent
-    files = sorted(p for pkg in ("pickscan_tasks", "storage") for p in (root / pkg).rglob("*.py"))
-    return fingerprint_paths(files)
+#: The packages whose code a step's fingerprint covers; the rest (numpy, Open3D, ...) is pinned by the install.
+_OWN_PACKAGES = ("pickscan_tasks", "storage")
+_ROOT = Path(__file__).resolve().parent.parent
 
 
-CODE_FINGERPRINT = _code_fingerprint()
+def _module_file(name: str) -> Path | None:
+    """The source file of the own module ``name`` (a module or a package's ``__init__``), None if there is none."""
+    base = _ROOT.joinpath(*name.split("."))
+    for candidate in (base.with_suffix(".py"), base / "__init__.py"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _imported_modules(file: Path) -> set[str]:
+    """Own modules a source file imports anywhere in it (function-local imports included)."""
+    import ast
+
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(file.read_text(), str(file))):
+        if isinstance(node, ast.Import):
+            names.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module)
+            names.update(f"{node.module}.{alias.name}" for alias in node.names)  # ``from package import module``
+    return {n for n in names if n.split(".")[0] in _OWN_PACKAGES}
+
+
+def code_modules(module: str) -> dict[str, Path]:
+    """The own module ``module`` and every own module it imports, directly or through others, with the packages
+    they are in (whose ``__init__`` an import runs): name -> file."""
+    found: dict[str, Path] = {}
+    pending = [module]
+    while pending:
+        name = pending.pop()
+        file = _module_file(name)
+        if name in found or file is None:
+            continue
+        found[name] = file
+        pending.extend(_imported_modules(file))
+        pending.extend(".".join(name.split(".")[:i]) for i in range(1, name.count(".") + 1))
+    if module not in found:
+        raise ValueError(f"{module} is not a module of {', '.join(_OWN_PACKAGES)}")
+    return found
+
+
+@functools.cache
+def code_fingerprint(module: str) -> str:
+    """Hash of the source files of :func:`code_modules` of ``module``. A step's fingerprint contains its task
+    module's: Prefect's TASK_SOURCE sees only a task function's own text, not the helpers it calls, and hashing
+    only what a step runs keeps an edit to the evaluation code or to a later step from invalidating the steps
+    before it (their upstream fingerprints carry a change in any step before on)."""
+    from storage.fingerprint import fingerprint_paths, fingerprint_record
+
+    return fingerprint_record({name: fingerprint_paths([file]) for name, file in code_modules(module).items()})
+
 
 #: Keyed on the task's inputs and its source code, never on the run id, so that a second run with the
 #: same inputs is served from the cache. Inputs are small (paths, fingerprints, parameter objects).
@@ -57,14 +103,15 @@ def camera_poses(store: ScanStore) -> np.ndarray:
     return np.asarray(store.root[CAMERA_GROUP]["poses"][...])
 
 
-def step_fingerprint(step: str, *parts: object) -> str:
-    """Fingerprint of a step's inputs: its name, its upstream references and its parameter sections."""
+def step_fingerprint(step: str, code: str, *parts: object) -> str:
+    """Fingerprint of a step's inputs: its name, the code of its task module ``code`` (:func:`code_fingerprint`),
+    its upstream references and its parameter sections."""
     from storage.fingerprint import fingerprint_record
 
     def plain(p: object) -> object:
         return p.model_dump(mode="json") if isinstance(p, BaseModel) else p
 
-    return fingerprint_record({"step": step, "code": CODE_FINGERPRINT, "parts": [plain(p) for p in parts]})
+    return fingerprint_record({"step": step, "code": code_fingerprint(code), "parts": [plain(p) for p in parts]})
 
 
 @contextmanager

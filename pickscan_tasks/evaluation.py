@@ -34,7 +34,8 @@ from prefect import task
 from prefect.cache_policies import NO_CACHE
 
 from pickscan_tasks.config import EvaluationParams
-from pickscan_tasks.metrics import masks_iou, match_one_to_one, temporal_iou
+from pickscan_tasks.masks import masks_iou
+from pickscan_tasks.metrics import match_one_to_one, temporal_iou
 from storage.errors import ScanInputError
 from storage.ground_truth import GroundTruth
 from storage.mesh_io import TexturedMesh, load_mesh

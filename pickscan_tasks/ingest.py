@@ -6,7 +6,7 @@ from pathlib import Path
 
 from prefect import task
 
-from pickscan_tasks.common import CODE_FINGERPRINT, STEP_CACHE_POLICY, StoreRef
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, code_fingerprint
 from pickscan_tasks.config import IngestParams
 from pickscan_tasks.progress import frame_progress
 from storage.errors import ScanInputError
@@ -19,7 +19,7 @@ from storage.store import INPUT_GROUP, ScanStore, StoreError
 def source_fingerprint(scan: Path, params: IngestParams) -> str:
     """Fingerprint of the capture's bytes (and its IMU sidecar, if named) together with the ingest parameters."""
     files = [Path(scan)] + ([Path(params.imu)] if params.imu else [])
-    return fingerprint_record({"source": fingerprint_paths(files), "params": params.model_dump(mode="json"), "code": CODE_FINGERPRINT})
+    return fingerprint_record({"source": fingerprint_paths(files), "params": params.model_dump(mode="json"), "code": code_fingerprint(__name__)})
 
 
 def current_store_ref(out: Path, fingerprint: str) -> StoreRef | None:

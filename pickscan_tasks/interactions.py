@@ -24,7 +24,7 @@ from prefect import task
 
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
 from pickscan_tasks.config import BestFrameParams, InteractionParams
-from pickscan_tasks.metrics import masks_iou
+from pickscan_tasks.masks import masks_iou
 
 __all__ = [
     "BestFrame",

@@ -49,14 +49,6 @@ def match_intervals(found: list[tuple[int, int]], truth: list[tuple[int, int]], 
     return per_truth, len(found) - len(pairs)
 
 
-def masks_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Per-frame IoU of (n,h,w) bool masks; NaN where both are empty."""
-    inter = (a & b).reshape(len(a), -1).sum(axis=1)
-    union = (a | b).reshape(len(a), -1).sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(union > 0, inter / np.maximum(union, 1), np.nan)
-
-
 def trajectory_errors(poses: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-frame (translation error in metres, rotation error in degrees) of camera-to-world poses against the
     truth, in the same world frame (no alignment)."""
@@ -134,18 +126,28 @@ def refine_alignment(source: np.ndarray, target: np.ndarray, init: np.ndarray, m
     return T
 
 
-def mesh_accuracy(vertices: np.ndarray, faces: np.ndarray, true_vertices: np.ndarray, true_faces: np.ndarray, init: np.ndarray, *, samples: int = 10_000, seed: int = 0, icp_max_m: float = 0.01, f_threshold_m: float = 0.005) -> dict:
+#: ICP's correspondence distances, coarse to fine (metres): the alignment at an estimate's best frame can be
+#: centimetres off, and ICP within 1 cm alone then stops in a local minimum that depends on the samples drawn
+#: (gt-arm paper-3 s2's banana at e90ba90: 1.43, 5.66, 5.64, 9.09 cm over sample seeds 0-3; coarse to fine
+#: 0.70, 0.70, 0.71, 0.70 cm).
+ICP_SCHEDULE_M = (0.04, 0.02, 0.01)
+
+
+def mesh_accuracy(vertices: np.ndarray, faces: np.ndarray, true_vertices: np.ndarray, true_faces: np.ndarray, init: np.ndarray, *, samples: int = 10_000, seed: int = 0, icp_schedule_m: tuple[float, ...] = ICP_SCHEDULE_M, f_threshold_m: float = 0.005) -> dict:
     """Chamfer distance and F-score of a reconstructed mesh against the true one.
 
     Both meshes are sampled (``samples`` seeded points each); the reconstruction's samples are moved into the
-    true mesh's frame by ``init`` (from the estimated pose), refined by point-to-point ICP.
+    true mesh's frame by ``init`` (from the estimated pose), refined by point-to-point ICP run once per
+    correspondence distance of ``icp_schedule_m`` (metres, coarse to fine), each from the last one's result.
 
     Returns:
         ``{"chamfer_m", "f_score", "alignment"}`` with the (4,4) reconstruction-to-truth transform.
     """
     est = sample_surface(vertices, faces, samples, seed)
     truth = sample_surface(true_vertices, true_faces, samples, seed + 1)
-    T = refine_alignment(est, truth, init, icp_max_m)
+    T = np.asarray(init, np.float64)
+    for max_distance in icp_schedule_m:
+        T = refine_alignment(est, truth, T, max_distance)
     moved = est @ T[:3, :3].T + T[:3, 3]
     return {"chamfer_m": chamfer_distance(moved, truth), "f_score": f_score(moved, truth, f_threshold_m), "alignment": T}
 

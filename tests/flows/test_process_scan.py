@@ -7,7 +7,8 @@ import json
 import numpy as np
 import yaml
 
-from pickscan_tasks.metrics import masks_iou, temporal_iou
+from pickscan_tasks.masks import masks_iou
+from pickscan_tasks.metrics import temporal_iou
 from storage.ground_truth import GroundTruth
 from storage.store import ScanStore
 from tests.flows.test_cli import run_cli

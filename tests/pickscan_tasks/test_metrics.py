@@ -15,7 +15,6 @@ from pickscan_tasks.metrics import (
     chamfer_distance,
     f_score,
     fit_object_alignment,
-    masks_iou,
     match_intervals,
     match_one_to_one,
     mesh_accuracy,
@@ -66,14 +65,6 @@ def test_match_intervals_misses_and_spurious():
     assert match_intervals([(0, 9)], []) == ([], 1)
 
 
-def test_masks_iou_is_nan_where_both_are_empty():
-    a = np.zeros((2, 2, 2), bool)
-    b = np.zeros((2, 2, 2), bool)
-    a[0, 0, 0] = b[0, 0, 0] = b[0, 0, 1] = True
-    iou = masks_iou(a, b)
-    assert iou[0] == 0.5 and math.isnan(iou[1])
-
-
 def sphere(radius: float):
     mesh = trimesh.creation.icosphere(subdivisions=5, radius=radius)
     return np.asarray(mesh.vertices), np.asarray(mesh.faces)
@@ -108,7 +99,7 @@ def test_a_shifted_unit_cube_aligned_by_its_pose_has_no_error():
     shifted = np.asarray(cube.vertices) + [0.3, -0.2, 0.1]
     init = np.eye(4)
     init[:3, 3] = [-0.3, 0.2, -0.1]  # the estimated pose: reconstruction frame -> truth frame
-    exact = mesh_accuracy(shifted, np.asarray(cube.faces), np.asarray(cube.vertices), np.asarray(cube.faces), init, icp_max_m=0.05, f_threshold_m=0.05)
+    exact = mesh_accuracy(shifted, np.asarray(cube.faces), np.asarray(cube.vertices), np.asarray(cube.faces), init, icp_schedule_m=(0.05,), f_threshold_m=0.05)
     # what is left is the sampling floor: two sample sets of the same cube (about 2.4 cm apart at 10 000 samples)
     floor = chamfer_distance(sample_surface(np.asarray(cube.vertices), np.asarray(cube.faces), 10_000, 0), sample_surface(np.asarray(cube.vertices), np.asarray(cube.faces), 10_000, 1))
     assert abs(exact["chamfer_m"] - floor) < 1e-3 and exact["f_score"] > 0.99
@@ -116,8 +107,20 @@ def test_a_shifted_unit_cube_aligned_by_its_pose_has_no_error():
     # a start 2 cm off is refined by ICP to the same alignment
     off = init.copy()
     off[0, 3] += 0.02
-    refined = mesh_accuracy(shifted, np.asarray(cube.faces), np.asarray(cube.vertices), np.asarray(cube.faces), off, icp_max_m=0.05, f_threshold_m=0.05)
+    refined = mesh_accuracy(shifted, np.asarray(cube.faces), np.asarray(cube.vertices), np.asarray(cube.faces), off, icp_schedule_m=(0.05,), f_threshold_m=0.05)
     np.testing.assert_allclose(refined["alignment"][:3, 3], init[:3, 3], atol=5e-3)
+
+
+def test_coarse_to_fine_icp_aligns_a_start_that_icp_within_1_cm_leaves_short():
+    rod = trimesh.creation.box(extents=(0.2, 0.04, 0.04))
+    vertices, faces = np.asarray(rod.vertices), np.asarray(rod.faces)
+    init = np.eye(4)
+    init[0, 3] = 0.03  # 3 cm along the rod's axis: its end faces are beyond a 1 cm correspondence distance
+    fine_only = mesh_accuracy(vertices, faces, vertices, faces, init, icp_schedule_m=(0.01,))
+    scheduled = mesh_accuracy(vertices, faces, vertices, faces, init)
+    assert fine_only["alignment"][0, 3] > 0.01  # measured 1.7 cm left over after 50 iterations
+    assert abs(scheduled["alignment"][0, 3]) < 1e-3
+    assert scheduled["chamfer_m"] < 0.5 * fine_only["chamfer_m"]
 
 
 def test_pose_errors_after_the_fixed_alignment():

@@ -1,0 +1,66 @@
+"""The code fingerprint a step's cache key contains (pickscan_tasks/common.py): which code it covers."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from pickscan_tasks import common
+
+
+@pytest.fixture
+def own_packages(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """A root with the two own packages: ``step_a`` imports ``helper`` at the top and ``storage.io`` inside a
+    function; ``step_b`` imports only third-party code; ``evaluation`` imports ``step_a``."""
+    files = {
+        "pickscan_tasks/__init__.py": "",
+        "pickscan_tasks/helper.py": "X = 1\n",
+        "pickscan_tasks/step_a.py": "import numpy\nfrom pickscan_tasks.helper import X\n\ndef f():\n    from storage import io\n",
+        "pickscan_tasks/step_b.py": "import numpy as np\n",
+        "pickscan_tasks/evaluation.py": "from pickscan_tasks import step_a\n",
+        "storage/__init__.py": "",
+        "storage/io.py": "Y = 2\n",
+    }
+    for name, text in files.items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text(text)
+    monkeypatch.setattr(common, "_ROOT", tmp_path)
+    common.code_fingerprint.cache_clear()
+    yield tmp_path
+    common.code_fingerprint.cache_clear()
+
+
+def test_code_modules_follow_own_imports_transitively_including_function_local_ones(own_packages: Path):
+    assert set(common.code_modules("pickscan_tasks.step_a")) == {"pickscan_tasks", "pickscan_tasks.step_a", "pickscan_tasks.helper", "storage", "storage.io"}
+    assert set(common.code_modules("pickscan_tasks.step_b")) == {"pickscan_tasks", "pickscan_tasks.step_b"}
+    # ``from package import module`` names the module
+    assert "pickscan_tasks.helper" in common.code_modules("pickscan_tasks.evaluation")
+
+
+def test_an_edit_changes_the_fingerprint_of_the_modules_that_import_it_only(own_packages: Path):
+    before = {m: common.code_fingerprint(f"pickscan_tasks.{m}") for m in ("step_a", "step_b", "evaluation")}
+    (own_packages / "storage/io.py").write_text("Y = 3\n")
+    common.code_fingerprint.cache_clear()
+    after = {m: common.code_fingerprint(f"pickscan_tasks.{m}") for m in ("step_a", "step_b", "evaluation")}
+    assert after["step_a"] != before["step_a"] and after["evaluation"] != before["evaluation"]
+    assert after["step_b"] == before["step_b"]
+
+
+def test_editing_evaluation_code_leaves_a_step_fingerprint_alone(own_packages: Path):
+    before = common.step_fingerprint("a", "pickscan_tasks.step_a", "upstream")
+    (own_packages / "pickscan_tasks/evaluation.py").write_text("from pickscan_tasks import step_a\nZ = 0\n")
+    common.code_fingerprint.cache_clear()
+    assert common.step_fingerprint("a", "pickscan_tasks.step_a", "upstream") == before
+    assert common.step_fingerprint("a", "pickscan_tasks.step_a", "other upstream") != before
+
+
+def test_unknown_module_is_refused(own_packages: Path):
+    with pytest.raises(ValueError, match="pickscan_tasks.missing"):
+        common.code_fingerprint("pickscan_tasks.missing")
+
+
+def test_the_real_processing_steps_do_not_import_the_evaluation_measures():
+    for step in ("ingest", "arm", "interactions", "tracking", "reconstruction", "oracle"):
+        modules = common.code_modules(f"pickscan_tasks.{step}")
+        assert "pickscan_tasks.metrics" not in modules and "pickscan_tasks.evaluation" not in modules, step
