@@ -11,7 +11,7 @@ Per object: two-way chamfer (cm) and F-score at 5 mm after aligning with the est
 per-frame pose error (deg, cm) after the one fixed mesh-frame alignment (fitted over all frames; in brackets the
 alignment at the best frame alone), seconds (median of ``--repeats``) and
 frames. ``--speedup``: the scan's objects (first three) sequentially (one worker) and on two workers (threads, a
-two-process Dask LocalCluster), wall time of the whole stage.
+two-process Dask LocalCluster that the stage starts, and one already running), wall time of the whole stage.
 """
 
 from __future__ import annotations
@@ -123,17 +123,24 @@ def measure_object(store: ScanStore, truth: GroundTruth, record: dict, params: R
 
 
 def speedup(store_path: Path, object_ids: list[str], params: ReconstructionParams, repeats: int) -> dict:
-    from flows.reconstruct import reconstruct_objects
+    """Median wall seconds of the reconstruction stage over ``repeats``: sequentially, on two threads, on a Dask
+    LocalCluster of two processes started by the stage (``--runner dask``, its start-up included) and on such a
+    cluster already running (``--dask-address``; its workers have imported the task module, as after a first job)."""
+    from distributed import Client, LocalCluster
 
-    times: dict[str, list[float]] = {"sequential": [], "threads x2": [], "dask x2": []}
-    for _ in range(repeats):
-        for name, runner, workers in (("sequential", "threads", 1), ("threads x2", "threads", 2), ("dask x2", "dask", 2)):
-            out = store_path.parent / f"speedup-{runner}{workers}"
-            shutil.rmtree(out, ignore_errors=True)
-            started = time.perf_counter()
-            # a fresh output folder changes every object's fingerprint, so nothing comes from the cache
-            reconstruct_objects(store_path, out, object_ids, params, runner, None, workers=workers)
-            times[name].append(time.perf_counter() - started)
+    from flows.reconstruct import local_cluster_kwargs, reconstruct_objects
+
+    times: dict[str, list[float]] = {"sequential": [], "threads x2": [], "dask x2": [], "dask x2 running": []}
+    with LocalCluster(**local_cluster_kwargs(2)) as cluster, Client(cluster) as client:
+        client.run(__import__, "pickscan_tasks.reconstruction")
+        for _ in range(repeats):
+            for name, runner, workers, address in (("sequential", "threads", 1, None), ("threads x2", "threads", 2, None), ("dask x2", "dask", 2, None), ("dask x2 running", "dask", 2, cluster.scheduler_address)):
+                out = store_path.parent / f"speedup-{name.replace(' ', '-')}"
+                shutil.rmtree(out, ignore_errors=True)
+                started = time.perf_counter()
+                # a fresh output folder changes every object's fingerprint, so nothing comes from the cache
+                reconstruct_objects(store_path, out, object_ids, params, runner, address, workers=workers)
+                times[name].append(time.perf_counter() - started)
     return {k: statistics.median(v) for k, v in times.items()}
 
 

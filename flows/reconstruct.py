@@ -43,15 +43,17 @@ def make_task_runner(runner: str = "threads", dask_address: str | None = None, w
 
     if dask_address:
         return DaskTaskRunner(address=dask_address)
+    return DaskTaskRunner(cluster_class="distributed.LocalCluster", cluster_kwargs=local_cluster_kwargs(workers))
+
+
+def local_cluster_kwargs(workers: int) -> dict:
+    """Arguments of the ``distributed.LocalCluster`` that ``--runner dask`` starts when given no address."""
     # One thread per worker process: the work is Open3D and numpy, which gain more from processes than threads;
     # OpenMP inside each worker is limited to one thread so that two workers do not fight over two cores. The
     # workers report to this process's Prefect API: without it each would start a temporary server of its own
     # (seen: two more servers, 30 s each on a loaded machine, and SQLite "database is locked" errors).
     env = {"OMP_NUM_THREADS": "1", "PREFECT_API_URL": prefect_api_url()}
-    return DaskTaskRunner(
-        cluster_class="distributed.LocalCluster",
-        cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None, "env": env},
-    )
+    return {"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None, "env": env}
 
 
 def prefect_api_url() -> str:
