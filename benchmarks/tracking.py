@@ -23,10 +23,10 @@ tracking was computed.
 
 With ``--runs`` and ``--retrack`` each surviving object is tracked again by this checkout's tracker, alone and
 read-only, from its run's discovery outputs (seed, camera poses, arm, candidates), with the default tracking
-parameters and ``--set tracking.KEY=VALUE`` overrides, in a few minutes instead of the hours a new benchmark
-takes (any code change invalidates its cached discovery). Duplicate suppression is not redone: where a track
-was suppressed, the survivor's take-over of its frames is missing (the scan's line says so). Speeds are then
-those of one object at a time on an otherwise idle core.
+parameters and ``--set tracking.KEY=VALUE`` overrides, in a few minutes instead of the hour a new benchmark
+takes (an edit to the tracker's code, or to code it imports, invalidates tracking and every step after it).
+Duplicate suppression is not redone: where a track was suppressed, the survivor's take-over of its frames is
+missing (the scan's line says so). Speeds are then those of one object at a time on an otherwise idle core.
 
     .venv/bin/python benchmarks/tracking.py /tmp/bench --runs RESULTS/runs --retrack [--set tracking.hand_arm_log_odds=1.0]
 """
