@@ -429,6 +429,26 @@ def held_by_colour(rgb: np.ndarray, moved: np.ndarray, arm: np.ndarray, hand: np
 # ---------------------------------------------------------------------------------------------- the model
 
 
+#: Bits per axis of :func:`lexicographic_codes` (three fit in an int64).
+_CODE_BITS = 21
+
+
+def lexicographic_codes(keys: np.ndarray) -> np.ndarray | None:
+    """(N,3) int64 voxel indices -> (N,) int64 codes whose numeric order is the rows' lexicographic order (equal
+    rows, equal codes); None when the rows span 2**21 voxels or more along an axis.
+
+    ``np.unique(keys, axis=0)`` sorts the rows as structured records, 14 ms a call for an object model's 10^5
+    voxels (a seventh of a track's time, measured on paper-1 s0); sorting one int64 per row gives the same
+    voxels in the same order several times faster."""
+    if not len(keys):
+        return None
+    low = keys.min(axis=0)
+    shifted = keys - low
+    if (shifted.max(axis=0) >= 1 << _CODE_BITS).any():
+        return None
+    return (shifted[:, 0] << (2 * _CODE_BITS)) | (shifted[:, 1] << _CODE_BITS) | shifted[:, 2]
+
+
 class ObjectModel:
     """An object's surface as voxel-centre points in its own frame, grown frame by frame.
 
@@ -457,7 +477,12 @@ class ObjectModel:
         keys = np.concatenate([self._keys, np.floor(points[ok] / self.voxel).astype(np.int64)])
         counts = np.concatenate([self._counts, np.full(int(ok.sum()), weight, np.int64)])
         sums = np.concatenate([self._normal_sums, normals[ok] * weight])
-        self._keys, inverse = np.unique(keys, axis=0, return_inverse=True)
+        codes = lexicographic_codes(keys)
+        if codes is None:
+            self._keys, inverse = np.unique(keys, axis=0, return_inverse=True)
+        else:
+            _, first, inverse = np.unique(codes, return_index=True, return_inverse=True)
+            self._keys = keys[first]
         inverse = inverse.reshape(-1)
         self._counts = np.bincount(inverse, weights=counts, minlength=len(self._keys)).astype(np.int64)
         self._normal_sums = np.stack([np.bincount(inverse, weights=sums[:, k], minlength=len(self._keys)) for k in range(3)], axis=1)

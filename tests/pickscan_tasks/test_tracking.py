@@ -21,6 +21,7 @@ from pickscan_tasks.tracking import (
     image_normals,
     largest_cluster,
     learn_object_colours,
+    lexicographic_codes,
     orthonormalised,
     render_depth,
 )
@@ -89,6 +90,32 @@ def test_object_model_keeps_voxels_seen_often_enough():
     model.rebuild()
     assert np.allclose(np.sort(model.points, axis=0), [[0.005, 0.005, 0.005], [0.505, 0.505, 0.505]])  # voxel centres
     assert np.allclose(model.normals[np.argmin(model.points[:, 0])], [0, 0, 1])
+
+
+def test_lexicographic_codes_order_rows_as_numpy_does_and_give_up_beyond_their_range():
+    keys = np.array([[0, 0, 1], [-1, 5, 0], [0, -3, 7], [0, 0, 1], [-1, 4, 9]], np.int64)
+    codes = lexicographic_codes(keys)
+    # shifted by the minimum (-1, -3, 0): rows become (1,3,1), (0,8,0), (1,0,7), (1,3,1), (0,7,9)
+    assert codes[0] == (1 << 42) | (3 << 21) | 1 and codes[0] == codes[3]
+    np.testing.assert_array_equal(np.argsort(codes, kind="stable"), [4, 1, 2, 0, 3])  # (-1,4,9) < (-1,5,0) < (0,-3,7) < (0,0,1)
+    assert lexicographic_codes(np.array([[0, 0, 0], [0, 1 << 21, 0]], np.int64)) is None
+    assert lexicographic_codes(np.zeros((0, 3), np.int64)) is None
+
+
+@pytest.mark.parametrize("spread", [0.05, 1e5])  # 1e5 m: beyond the codes' range at 1 cm, numpy's row sort instead
+def test_object_model_voxels_are_those_of_numpys_row_unique(spread):
+    rng = np.random.default_rng(1)
+    model = ObjectModel(voxel_m=0.01, min_views=1)
+    batches = [rng.uniform(-0.05, 0.05, (500, 3)) for _ in range(3)]
+    batches[1][0] = [spread, 0.0, -spread]
+    normals = np.tile([0.0, 0.0, 1.0], (500, 1))
+    for points in batches:
+        model.add(points, normals)
+    model.rebuild()
+    keys = np.floor(np.concatenate(batches) / 0.01).astype(np.int64)
+    expected, counts = np.unique(keys, axis=0, return_counts=True)
+    np.testing.assert_allclose(model.points, (expected + 0.5) * 0.01)
+    np.testing.assert_array_equal(model._counts, counts)
 
 
 def test_seeds_of_discovery_and_of_the_oracle_point_at_their_masks():
