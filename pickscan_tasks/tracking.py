@@ -35,6 +35,7 @@ object-to-world for the object; pixel (u, v) = (column, row).
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -100,6 +101,26 @@ class Frame:
     rgb: np.ndarray
 
 
+def _read_on_first_use(name: str) -> functools.cached_property:
+    return functools.cached_property(lambda frame: frame.video.image(name, frame.t))
+
+
+class StoredFrame(Frame):
+    """A :class:`Frame` of a :class:`VideoSource` whose images are each read from the store when first used:
+    most passes over the video need two or three of the five (a track of paper-1 s0 read every chunk of each
+    5.8 times, 23 s of its 83, when frames were read whole)."""
+
+    def __init__(self, video: VideoSource, t: int) -> None:  # not the dataclass's: the images come on demand
+        self.video, self.t = video, t
+        self.camera = video.cameras[t]
+
+    depth = _read_on_first_use("depth")
+    arm = _read_on_first_use("arm")
+    candidate = _read_on_first_use("candidate")
+    distance = _read_on_first_use("distance")
+    rgb = _read_on_first_use("rgb")
+
+
 class VideoSource:
     """Frame access to a scan store's depth, RGB, arm and candidate masks, distances to the initial cloud and
     refined camera poses, one cached chunk per array (tracking walks frames in order, forwards or backwards)."""
@@ -127,7 +148,8 @@ class VideoSource:
             self._scene = load_grid(self._store)
         return self._scene.distance(points)
 
-    def _get(self, name: str, t: int) -> np.ndarray:
+    def image(self, name: str, t: int) -> np.ndarray:
+        """Frame ``t`` of the array ``name`` (``depth``, ``rgb``, ``arm``, ``candidate`` or ``distance``)."""
         c = t // self.chunk
         hit = self._cache.get(name)
         if hit is None or hit[0] != c:
@@ -136,7 +158,7 @@ class VideoSource:
         return hit[1][t - c * self.chunk]
 
     def frame(self, t: int) -> Frame:
-        return Frame(self._get("depth", t), self._get("arm", t), self._get("candidate", t), self._get("distance", t), self.cameras[t], self._get("rgb", t))
+        return StoredFrame(self, t)
 
 
 class MaskTracker(Protocol):
