@@ -314,7 +314,6 @@ def icp_to_segment(
     tree = cKDTree(target, balanced_tree=False, compact_nodes=False)
     normals = np.nan_to_num(target_normals.astype(np.float64))
     inliers = 0
-    sw = np.sqrt(point_weight)
     for _ in range(iterations):
         x = model @ T[:3, :3].T + T[:3, 3]
         d, idx = tree.query(x, distance_upper_bound=gate_m)
