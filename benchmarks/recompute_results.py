@@ -6,8 +6,8 @@ objects/<id>/mask and poses, objects/<id>/mesh.ply) and the ground truth files (
 zarr, meshes/<name>.glb), and recomputes with its own code: mean mask IoU per detection and true object
 over the frames where either mask is non-empty, a one-to-one matching (scipy's linear_sum_assignment, a match
 needing IoU >= --min-mask-iou, 0.5 by default), false positives, precision, recall, and chamfer distance (trimesh surface samples, 10 000
-per mesh, Open3D point-to-point ICP within 4, 2 and 1 cm in turn from the pose at the detection's best frame and
-from it turned 30 degrees either way about each axis, the lowest two-way mean of nearest-neighbour distances). It prints both figures side by side and exits with status 1 when they
+per mesh, Open3D point-to-point ICP within 4, 2 and 1 cm in turn from the pose at the detection's best frame, two-way mean
+of nearest-neighbour distances). It prints both figures side by side and exits with status 1 when they
 disagree by more than the tolerances (precision and recall 1e-5, the csv's 6 digits; mask IoU 1e-4; chamfer
 5 % or 0.02 cm: different samples).
 
@@ -32,7 +32,6 @@ from scipy.spatial import cKDTree
 
 SAMPLES = 10_000
 ICP_SCHEDULE_M = (0.04, 0.02, 0.01)
-START_TURN_RAD = math.radians(30.0)
 
 
 def mean_mask_ious(store: zarr.Group, ids: list[str], instance: zarr.Array, handled: list[int]) -> np.ndarray:
@@ -76,26 +75,16 @@ def chamfer_cm(recon: Path, truth: Path, recon_to_truth: np.ndarray) -> float:
     ref = surface_samples(trimesh.load(str(truth), force="mesh"), 12)
     source, target = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
     source.points, target.points = o3d.utility.Vector3dVector(est), o3d.utility.Vector3dVector(ref)
-    ref_tree = cKDTree(ref)
-    # the measure's own definition: from the pose, and from it turned 30 degrees either way about each axis
-    # through the moved samples' centre, point-to-point ICP within 4, then 2, then 1 cm, each up to 50 iterations
-    # from the last one's result (Open3D stops at 30 by default); the lowest two-way mean counts
+    # the measure's own definition: point-to-point ICP within 4, then 2, then 1 cm, each up to 50 iterations from
+    # the last one's result (Open3D stops at 30 by default)
     criteria = o3d.pipelines.registration.ICPConvergenceCriteria(relative_fitness=1e-12, relative_rmse=1e-12, max_iteration=50)
-    centre = (est @ recon_to_truth[:3, :3].T + recon_to_truth[:3, 3]).mean(axis=0)
-    starts = [recon_to_truth]
-    for axis in np.eye(3):
-        for angle in (START_TURN_RAD, -START_TURN_RAD):
-            turn = np.eye(4)
-            turn[:3, :3] = o3d.geometry.get_rotation_matrix_from_axis_angle(axis * angle)
-            turn[:3, 3] = centre - turn[:3, :3] @ centre
-            starts.append(turn @ recon_to_truth)
-    best = math.inf
-    for transform in starts:
-        for max_distance in ICP_SCHEDULE_M:
-            transform = o3d.pipelines.registration.registration_icp(source, target, max_distance, transform, o3d.pipelines.registration.TransformationEstimationPointToPoint(), criteria).transformation
-        moved = est @ transform[:3, :3].T + transform[:3, 3]
-        best = min(best, 100.0 * (ref_tree.query(moved)[0].mean() + cKDTree(moved).query(ref)[0].mean()) / 2)
-    return best
+    transform = recon_to_truth
+    for max_distance in ICP_SCHEDULE_M:
+        transform = o3d.pipelines.registration.registration_icp(source, target, max_distance, transform, o3d.pipelines.registration.TransformationEstimationPointToPoint(), criteria).transformation
+    moved = est @ transform[:3, :3].T + transform[:3, 3]
+    d1, _ = cKDTree(ref).query(moved)
+    d2, _ = cKDTree(moved).query(ref)
+    return 100.0 * (d1.mean() + d2.mean()) / 2
 
 
 def object_poses(store: zarr.Group, i: str) -> np.ndarray:

@@ -132,53 +132,24 @@ def refine_alignment(source: np.ndarray, target: np.ndarray, init: np.ndarray, m
 #: 0.70, 0.70, 0.71, 0.70 cm).
 ICP_SCHEDULE_M = (0.04, 0.02, 0.01)
 
-#: ICP starts from the estimated pose and from it turned by this angle (degrees) either way about each axis
-#: through the reconstruction's centre; the alignment with the lowest chamfer counts. Coarse to fine from the
-#: pose alone still depended on the samples where a poor mesh meets a start that is centimetres off
-#: (oracle-mask paper-2 s2's sugar box at 0f1f3b3: 1.63, 3.10, 1.77, 3.11 cm over seeds 0-3; with the six
-#: turned starts too 1.33, 1.37, 1.35, 1.38 cm).
-ICP_START_TURN_DEG = 30.0
 
-
-def alignment_starts(init: np.ndarray, centre: np.ndarray, turn_deg: float) -> list[np.ndarray]:
-    """``init`` (4,4), then ``init`` followed by a turn of ``turn_deg`` and of ``-turn_deg`` about the x, y and z
-    axes through ``centre`` (3,) (target-frame coordinates): seven starts (one when ``turn_deg`` is 0)."""
-    starts = [np.asarray(init, np.float64)]
-    if turn_deg:
-        for axis in np.eye(3):
-            for sign in (1.0, -1.0):
-                turn = np.eye(4)
-                turn[:3, :3] = Rotation.from_rotvec(np.radians(sign * turn_deg) * axis).as_matrix()
-                turn[:3, 3] = centre - turn[:3, :3] @ centre
-                starts.append(turn @ starts[0])
-    return starts
-
-
-def mesh_accuracy(vertices: np.ndarray, faces: np.ndarray, true_vertices: np.ndarray, true_faces: np.ndarray, init: np.ndarray, *, samples: int = 10_000, seed: int = 0, icp_schedule_m: tuple[float, ...] = ICP_SCHEDULE_M, start_turn_deg: float = ICP_START_TURN_DEG, f_threshold_m: float = 0.005) -> dict:
+def mesh_accuracy(vertices: np.ndarray, faces: np.ndarray, true_vertices: np.ndarray, true_faces: np.ndarray, init: np.ndarray, *, samples: int = 10_000, seed: int = 0, icp_schedule_m: tuple[float, ...] = ICP_SCHEDULE_M, f_threshold_m: float = 0.005) -> dict:
     """Chamfer distance and F-score of a reconstructed mesh against the true one.
 
     Both meshes are sampled (``samples`` seeded points each); the reconstruction's samples are moved into the
-    true mesh's frame by ``init`` (from the estimated pose) and by each of :func:`alignment_starts` about their
-    centre, each refined by point-to-point ICP run once per correspondence distance of ``icp_schedule_m``
-    (metres, coarse to fine) from the last one's result; the refined alignment with the lowest chamfer counts.
+    true mesh's frame by ``init`` (from the estimated pose), refined by point-to-point ICP run once per
+    correspondence distance of ``icp_schedule_m`` (metres, coarse to fine), each from the last one's result.
 
     Returns:
         ``{"chamfer_m", "f_score", "alignment"}`` with the (4,4) reconstruction-to-truth transform.
     """
     est = sample_surface(vertices, faces, samples, seed)
     truth = sample_surface(true_vertices, true_faces, samples, seed + 1)
-    init = np.asarray(init, np.float64)
-    centre = (est @ init[:3, :3].T + init[:3, 3]).mean(axis=0)
-    best_chamfer, best = np.inf, init
-    for start in alignment_starts(init, centre, start_turn_deg):
-        T = start
-        for max_distance in icp_schedule_m:
-            T = refine_alignment(est, truth, T, max_distance)
-        chamfer = chamfer_distance(est @ T[:3, :3].T + T[:3, 3], truth)
-        if chamfer < best_chamfer:
-            best_chamfer, best = chamfer, T
-    moved = est @ best[:3, :3].T + best[:3, 3]
-    return {"chamfer_m": best_chamfer, "f_score": f_score(moved, truth, f_threshold_m), "alignment": best}
+    T = np.asarray(init, np.float64)
+    for max_distance in icp_schedule_m:
+        T = refine_alignment(est, truth, T, max_distance)
+    moved = est @ T[:3, :3].T + T[:3, 3]
+    return {"chamfer_m": chamfer_distance(moved, truth), "f_score": f_score(moved, truth, f_threshold_m), "alignment": T}
 
 
 def object_pose_errors(poses: np.ndarray, true_mesh_poses: np.ndarray, alignment: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

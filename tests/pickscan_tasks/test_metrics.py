@@ -11,7 +11,6 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from pickscan_tasks.metrics import (
-    alignment_starts,
     align_trajectory,
     chamfer_distance,
     f_score,
@@ -122,29 +121,6 @@ def test_coarse_to_fine_icp_aligns_a_start_that_icp_within_1_cm_leaves_short():
     assert fine_only["alignment"][0, 3] > 0.01  # measured 1.7 cm left over after 50 iterations
     assert abs(scheduled["alignment"][0, 3]) < 1e-3
     assert scheduled["chamfer_m"] < 0.5 * fine_only["chamfer_m"]
-
-
-def test_alignment_starts_turn_the_pose_about_the_centre_either_way_about_each_axis():
-    init = np.eye(4)
-    init[:3, 3] = [1.0, 0.0, 0.0]
-    centre = np.array([1.0, 2.0, 3.0])
-    starts = alignment_starts(init, centre, 90.0)
-    assert len(starts) == 7 and np.array_equal(starts[0], init) and len(alignment_starts(init, centre, 0.0)) == 1
-    # +90 degrees about x through the centre: the origin (moved to (1, 0, 0) by init) goes to (1, 2 + 3, 3 - 2)
-    np.testing.assert_allclose(starts[1] @ [0.0, 0.0, 0.0, 1.0], [1.0, 5.0, 1.0, 1.0], atol=1e-12)
-    for start in starts:
-        np.testing.assert_allclose(start @ np.r_[centre - init[:3, 3], 1.0], np.r_[centre, 1.0], atol=1e-12)  # the centre stays
-
-
-def test_the_best_of_the_turned_starts_is_never_worse_than_the_pose_alone():
-    rod = trimesh.creation.box(extents=(0.2, 0.04, 0.02))
-    vertices, faces = np.asarray(rod.vertices), np.asarray(rod.faces)
-    init = np.eye(4)
-    init[:3, :3] = Rotation.from_euler("z", 35, degrees=True).as_matrix()  # far beyond what ICP within 4 cm undoes
-    alone = mesh_accuracy(vertices, faces, vertices, faces, init, start_turn_deg=0.0)
-    turned = mesh_accuracy(vertices, faces, vertices, faces, init)
-    assert turned["chamfer_m"] <= alone["chamfer_m"] + 1e-12
-    assert turned["chamfer_m"] < 0.002  # a start turned back by 30 degrees reaches the true alignment
 
 
 def test_pose_errors_after_the_fixed_alignment():
