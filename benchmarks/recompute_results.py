@@ -11,6 +11,13 @@ of nearest-neighbour distances). It prints both figures side by side and exits w
 disagree by more than the tolerances (precision and recall 1e-5, the csv's 6 digits; mask IoU 1e-4; chamfer
 5 % or 0.02 cm: different samples).
 
+A chamfer depends on the surface samples drawn, and on a poor mesh by more than 5 %: ICP from the same start
+can end in a different local minimum for another draw (oracle-mask paper-2 s2's sugar box at 0f1f3b3: 1.63,
+3.10, 1.77 and 3.11 cm over four draws of pickscan's measure). A chamfer that disagrees with the first draw is
+therefore recomputed with SPREAD_DRAWS draws in all, and agrees when it lies within their range widened by the
+same tolerance (a scan's mean: within the means of the objects' lowest and highest draws); such figures are
+listed as agreeing "within the sample spread" and counted apart.
+
     .venv/bin/python benchmarks/recompute_results.py RESULTS DATASET [--min-mask-iou 0.5]
 """
 
@@ -22,6 +29,7 @@ import json
 import math
 import sys
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import open3d as o3d
@@ -32,6 +40,10 @@ from scipy.spatial import cKDTree
 
 SAMPLES = 10_000
 ICP_SCHEDULE_M = (0.04, 0.02, 0.01)
+#: Chamfer tolerance (relative, absolute cm): two implementations draw different samples.
+CHAMFER_TOLERANCE = (0.05, 0.02)
+#: Sample draws of a chamfer that disagrees at the first draw (the first included).
+SPREAD_DRAWS = 4
 
 
 def mean_mask_ious(store: zarr.Group, ids: list[str], instance: zarr.Array, handled: list[int]) -> np.ndarray:
@@ -70,9 +82,9 @@ def surface_samples(mesh: trimesh.Trimesh, seed: int) -> np.ndarray:
     return np.asarray(points)
 
 
-def chamfer_cm(recon: Path, truth: Path, recon_to_truth: np.ndarray) -> float:
-    est = surface_samples(trimesh.load(str(recon), force="mesh"), 11)
-    ref = surface_samples(trimesh.load(str(truth), force="mesh"), 12)
+def chamfer_cm(recon: Path, truth: Path, recon_to_truth: np.ndarray, draw: int = 0) -> float:
+    est = surface_samples(trimesh.load(str(recon), force="mesh"), 11 + 2 * draw)
+    ref = surface_samples(trimesh.load(str(truth), force="mesh"), 12 + 2 * draw)
     source, target = o3d.geometry.PointCloud(), o3d.geometry.PointCloud()
     source.points, target.points = o3d.utility.Vector3dVector(est), o3d.utility.Vector3dVector(ref)
     # the measure's own definition: point-to-point ICP within 4, then 2, then 1 cm, each up to 50 iterations from
@@ -87,6 +99,27 @@ def chamfer_cm(recon: Path, truth: Path, recon_to_truth: np.ndarray) -> float:
     return 100.0 * (d1.mean() + d2.mean()) / 2
 
 
+class ObjectFigures:
+    """One true object's recomputed figures: the mask IoU of its match (0 when unmatched) and its chamfer (NaN
+    without a matched mesh), with further sample draws of the chamfer computed on request."""
+
+    def __init__(self, mask_iou: float = 0.0, chamfer_inputs: tuple[Path, Path, np.ndarray] | None = None) -> None:
+        self.mask_iou = mask_iou
+        self._inputs = chamfer_inputs
+        self._draws = [chamfer_cm(*chamfer_inputs)] if chamfer_inputs else [math.nan]
+
+    @property
+    def chamfer_cm(self) -> float:
+        """The chamfer at the first draw."""
+        return self._draws[0]
+
+    def chamfer_draws(self) -> list[float]:
+        """The chamfer at every one of SPREAD_DRAWS draws (one NaN without a matched mesh)."""
+        if self._inputs is not None:
+            self._draws += [chamfer_cm(*self._inputs, draw=i) for i in range(len(self._draws), SPREAD_DRAWS)]
+        return self._draws
+
+
 def object_poses(store: zarr.Group, i: str) -> np.ndarray:
     for path in (f"reconstruction/objects/{i}/poses", f"objects/{i}/poses"):
         if path in store:
@@ -94,7 +127,7 @@ def object_poses(store: zarr.Group, i: str) -> np.ndarray:
     raise SystemExit(f"error: object {i} has no poses")
 
 
-def recompute(run: Path, scan: Path, min_iou: float) -> tuple[dict, dict[int, tuple[float, float]]]:
+def recompute(run: Path, scan: Path, min_iou: float) -> tuple[dict, dict[int, ObjectFigures]]:
     gt = zarr.open_group(str(scan / "gt.zarr"), mode="r")
     names = list(gt.attrs["object_names"])
     handled = sorted({int(k) for k in np.asarray(gt["interactions"][...]).reshape(-1, 3)[:, 0]})
@@ -104,25 +137,25 @@ def recompute(run: Path, scan: Path, min_iou: float) -> tuple[dict, dict[int, tu
     iou = mean_mask_ious(store, ids, gt["instance"], handled)
     pairs = matches(iou, min_iou)
     true_poses = np.asarray(gt["object_poses"][...])
-    per_object: dict[int, tuple[float, float]] = {k: (0.0, math.nan) for k in handled}
+    per_object = {k: ObjectFigures() for k in handled}
     for d, j in pairs:
         k = handled[j]
         mesh = run / "objects" / ids[d] / "mesh.ply"
-        chamfer = math.nan
+        chamfer_inputs = None
         if mesh.is_file():
             est = object_poses(store, ids[d])
             known = np.flatnonzero(np.isfinite(est).all(axis=(1, 2)) & np.isfinite(true_poses[k]).all(axis=(1, 2)))
             f = int(known[np.argmin(np.abs(known - int(objects[d]["best_frame"])))])
-            chamfer = chamfer_cm(mesh, scan / "meshes" / f"{names[k]}.glb", np.linalg.inv(true_poses[k, f]) @ est[f])
-        per_object[k] = (float(iou[d, j]), chamfer)
+            chamfer_inputs = (mesh, scan / "meshes" / f"{names[k]}.glb", np.linalg.inv(true_poses[k, f]) @ est[f])
+        per_object[k] = ObjectFigures(float(iou[d, j]), chamfer_inputs)
     tp = len(pairs)
-    chamfers = [c for _, c in per_object.values() if np.isfinite(c)]
+    chamfers = [o.chamfer_cm for o in per_object.values() if np.isfinite(o.chamfer_cm)]
     row = {
         "detections": len(objects),
         "false_positives": len(objects) - tp,
         "precision": tp / len(objects) if objects else math.nan,
         "recall": tp / len(handled) if handled else math.nan,
-        "mask_iou": float(np.mean([m for m, _ in per_object.values()])) if handled else math.nan,
+        "mask_iou": float(np.mean([o.mask_iou for o in per_object.values()])) if handled else math.nan,
         "chamfer_cm": float(np.mean(chamfers)) if chamfers else math.nan,
     }
     return row, per_object
@@ -138,6 +171,30 @@ def close(a: float, b: float, rel: float, abs_: float) -> bool:
     return abs(a - b) <= max(abs_, rel * abs(b))
 
 
+def within_spread(value: float, low: float, high: float, rel: float, abs_: float) -> bool:
+    """``value`` lies in ``[low, high]`` widened by the tolerance (``rel`` of the bound, at least ``abs_``)."""
+    return low - max(abs_, rel * abs(low)) <= value <= high + max(abs_, rel * abs(high))
+
+
+def mean_chamfer_spread(per_object: dict[int, ObjectFigures]) -> tuple[float, float]:
+    """A scan's mean chamfer with every object at its lowest draw, and at its highest."""
+    draws = [o.chamfer_draws() for o in per_object.values() if np.isfinite(o.chamfer_cm)]
+    return float(np.mean([min(d) for d in draws])), float(np.mean([max(d) for d in draws]))
+
+
+def chamfer_verdict(ours: float, first: float, spread: Callable[[], tuple[float, float]]) -> tuple[str, str]:
+    """``("agrees" | "spread" | "differs", note)`` for one chamfer figure: close to the first draw, else within the
+    draws' range (``spread`` computes it only when needed)."""
+    if close(first, ours, *CHAMFER_TOLERANCE):
+        return "agrees", ""
+    if math.isnan(ours) or math.isnan(first):
+        return "differs", ""
+    low, high = spread()
+    if within_spread(ours, low, high, *CHAMFER_TOLERANCE):
+        return "spread", f"  within the sample spread [{low:.4f}, {high:.4f}] of {SPREAD_DRAWS} draws"
+    return "differs", f"  DIFFERS (sample spread [{low:.4f}, {high:.4f}] of {SPREAD_DRAWS} draws)"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("results", type=Path)
@@ -147,28 +204,32 @@ def main() -> None:
     rows = [r for r in csv.DictReader((args.results / "results.csv").open()) if r["scene"] != "mean"]
     objects = list(csv.DictReader((args.results / "per_object.csv").open()))
     print(f"{'scene':<14} {'method':<12} {'figure':<16} {'results.csv':>11} {'recomputed':>10}")
-    bad = 0
+    verdicts = {"agrees": 0, "spread": 0, "differs": 0}
+
+    def report(scene: str, method: str, figure: str, ours: float, recomputed: float, verdict: str, note: str = "") -> None:
+        verdicts[verdict] += 1
+        print(f"{scene:<14} {method:<12} {figure:<16} {ours:>11.4f} {recomputed:>10.4f}{note or ('  DIFFERS' if verdict == 'differs' else '')}")
+
     for r in rows:
         run = args.results / "runs" / r["scene"] / r["method"]
         if r["level"] == "failed" or not (run / "objects.json").is_file():
             continue  # a failed run has no figures to check
         row, per_object = recompute(run, args.dataset / r["scene"], args.min_mask_iou)
-        oracle = r["level"] == "oracle"
-        checks = [("mask_iou", 1e-4, 1e-4), ("chamfer_cm", 0.05, 0.02)]
-        if not oracle:
+        checks = [("mask_iou", 1e-4, 1e-4)]
+        if r["level"] != "oracle":
             checks = [("detections", 0, 0), ("false_positives", 0, 0), ("precision", 0, 1e-5), ("recall", 0, 1e-5), *checks]  # csv: 6 digits
         for name, rel, abs_ in checks:
-            ok = close(row[name], number(r[name]), rel, abs_)
-            bad += not ok
-            print(f"{r['scene']:<14} {r['method']:<12} {name:<16} {number(r[name]):>11.4f} {row[name]:>10.4f}{'' if ok else '  DIFFERS'}")
+            report(r["scene"], r["method"], name, number(r[name]), row[name], "agrees" if close(row[name], number(r[name]), rel, abs_) else "differs")
+        ours = number(r["chamfer_cm"])
+        report(r["scene"], r["method"], "chamfer_cm", ours, row["chamfer_cm"], *chamfer_verdict(ours, row["chamfer_cm"], lambda: mean_chamfer_spread(per_object)))
         for o in (o for o in objects if o["scene"] == r["scene"] and o["method"] == r["method"]):
-            mask, chamfer = per_object[int(o["object"])]
-            for name, value, rel, abs_ in (("mask_iou", mask, 1e-4, 1e-4), ("chamfer_cm", chamfer, 0.05, 0.02)):
-                ok = close(value, number(o[name]), rel, abs_)
-                bad += not ok
-                print(f"{'':<14} {'':<12} {o['name'][:10] + ' ' + name[:5]:<16} {number(o[name]):>11.4f} {value:>10.4f}{'' if ok else '  DIFFERS'}")
-    print(f"{bad} figure(s) differ")
-    sys.exit(1 if bad else 0)
+            figures = per_object[int(o["object"])]
+            label = o["name"][:10] + " "
+            report("", "", label + "mask_", number(o["mask_iou"]), figures.mask_iou, "agrees" if close(figures.mask_iou, number(o["mask_iou"]), 1e-4, 1e-4) else "differs")
+            ours = number(o["chamfer_cm"])
+            report("", "", label + "chamf", ours, figures.chamfer_cm, *chamfer_verdict(ours, figures.chamfer_cm, lambda f=figures: (min(f.chamfer_draws()), max(f.chamfer_draws()))))
+    print(f"{verdicts['differs']} figure(s) differ; {verdicts['agrees']} agree at the first draw, {verdicts['spread']} within the sample spread")
+    sys.exit(1 if verdicts["differs"] else 0)
 
 
 if __name__ == "__main__":

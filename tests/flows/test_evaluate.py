@@ -136,6 +136,35 @@ def test_the_independent_recomputation_script_agrees(evaluated):
     assert "0 figure(s) differ" in done.stdout and "chamfer_cm" in done.stdout
 
 
+def recomputation_script():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "recompute_results.py"
+    spec = importlib.util.spec_from_file_location("recompute_results", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_recomputation_judges_a_chamfer_by_its_first_draw_then_by_the_spread_of_its_draws():
+    script = recomputation_script()
+    called = []
+
+    def spread():
+        called.append(True)
+        return 1.55, 3.1
+
+    assert script.chamfer_verdict(1.0, 1.04, spread)[0] == "agrees" and not called  # 4 % off: no more draws
+    assert script.chamfer_verdict(1.6, 3.0, spread)[0] == "spread" and called  # two ICP minima, ours the lower
+    # 5 % below the lowest draw is 1.4725 cm, above the highest 3.255 cm
+    assert script.chamfer_verdict(1.47, 3.0, spread)[0] == "differs"
+    assert script.chamfer_verdict(1.48, 3.0, spread)[0] == "spread"
+    assert script.chamfer_verdict(3.26, 3.0, spread)[0] == "differs"
+    assert script.chamfer_verdict(0.015, 0.0, lambda: (0.0, 0.0))[0] == "agrees"  # the 0.02 cm floor
+    assert script.chamfer_verdict(math.nan, math.nan, spread)[0] == "agrees"
+    assert script.chamfer_verdict(math.nan, 1.0, spread)[0] == "differs"
+
+
 def yaml_arm_backend(run: Path) -> str:
     import yaml
 
