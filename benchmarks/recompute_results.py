@@ -42,6 +42,8 @@ SAMPLES = 10_000
 ICP_SCHEDULE_M = (0.04, 0.02, 0.01)
 #: Chamfer tolerance (relative, absolute cm): two implementations draw different samples.
 CHAMFER_TOLERANCE = (0.05, 0.02)
+#: Mask IoU tolerance (relative, absolute): the csv's digits.
+MASK_IOU_TOLERANCE = (1e-4, 1e-4)
 #: Sample draws of a chamfer that disagrees at the first draw (the first included).
 SPREAD_DRAWS = 4
 
@@ -119,6 +121,11 @@ class ObjectFigures:
             self._draws += [chamfer_cm(*self._inputs, draw=i) for i in range(len(self._draws), SPREAD_DRAWS)]
         return self._draws
 
+    def chamfer_range(self) -> tuple[float, float]:
+        """The lowest and highest chamfer over the SPREAD_DRAWS draws."""
+        draws = self.chamfer_draws()
+        return min(draws), max(draws)
+
 
 def object_poses(store: zarr.Group, i: str) -> np.ndarray:
     for path in (f"reconstruction/objects/{i}/poses", f"objects/{i}/poses"):
@@ -178,8 +185,8 @@ def within_spread(value: float, low: float, high: float, rel: float, abs_: float
 
 def mean_chamfer_spread(per_object: dict[int, ObjectFigures]) -> tuple[float, float]:
     """A scan's mean chamfer with every object at its lowest draw, and at its highest."""
-    draws = [o.chamfer_draws() for o in per_object.values() if np.isfinite(o.chamfer_cm)]
-    return float(np.mean([min(d) for d in draws])), float(np.mean([max(d) for d in draws]))
+    ranges = np.array([o.chamfer_range() for o in per_object.values() if np.isfinite(o.chamfer_cm)])
+    return float(ranges[:, 0].mean()), float(ranges[:, 1].mean())
 
 
 def chamfer_verdict(ours: float, first: float, spread: Callable[[], tuple[float, float]]) -> tuple[str, str]:
@@ -215,7 +222,7 @@ def main() -> None:
         if r["level"] == "failed" or not (run / "objects.json").is_file():
             continue  # a failed run has no figures to check
         row, per_object = recompute(run, args.dataset / r["scene"], args.min_mask_iou)
-        checks = [("mask_iou", 1e-4, 1e-4)]
+        checks = [("mask_iou", *MASK_IOU_TOLERANCE)]
         if r["level"] != "oracle":
             checks = [("detections", 0, 0), ("false_positives", 0, 0), ("precision", 0, 1e-5), ("recall", 0, 1e-5), *checks]  # csv: 6 digits
         for name, rel, abs_ in checks:
@@ -225,9 +232,9 @@ def main() -> None:
         for o in (o for o in objects if o["scene"] == r["scene"] and o["method"] == r["method"]):
             figures = per_object[int(o["object"])]
             label = o["name"][:10] + " "
-            report("", "", label + "mask_", number(o["mask_iou"]), figures.mask_iou, "agrees" if close(figures.mask_iou, number(o["mask_iou"]), 1e-4, 1e-4) else "differs")
+            report("", "", label + "mask_", number(o["mask_iou"]), figures.mask_iou, "agrees" if close(figures.mask_iou, number(o["mask_iou"]), *MASK_IOU_TOLERANCE) else "differs")
             ours = number(o["chamfer_cm"])
-            report("", "", label + "chamf", ours, figures.chamfer_cm, *chamfer_verdict(ours, figures.chamfer_cm, lambda f=figures: (min(f.chamfer_draws()), max(f.chamfer_draws()))))
+            report("", "", label + "chamf", ours, figures.chamfer_cm, *chamfer_verdict(ours, figures.chamfer_cm, figures.chamfer_range))
     print(f"{verdicts['differs']} figure(s) differ; {verdicts['agrees']} agree at the first draw, {verdicts['spread']} within the sample spread")
     sys.exit(1 if verdicts["differs"] else 0)
 
