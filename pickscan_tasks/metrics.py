@@ -58,14 +58,40 @@ def trajectory_errors(poses: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray,
     return dt, dr
 
 
+def canonical_triangles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,3,3) the mesh's triangles in an order fixed by their coordinates alone.
+
+    Each triangle starts at its lexicographically smallest corner (the winding kept: a cyclic turn only) and the
+    triangles are sorted lexicographically by their nine coordinates, so two meshes that hold the same triangles
+    under any vertex numbering, face order or starting corner give the same array. Why: objects reconstruct on
+    parallel threads, and the same mesh comes back with its rows in another order from one run to the next.
+
+    Args:
+        vertices: (V,3).
+        faces: (F,3) vertex indices.
+    """
+    tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
+    if len(tri) == 0:
+        return tri
+    # the corner that sorts first (x, then y, then z) leads: order the corners by their lexicographic rank
+    keys = tri.reshape(-1, 3)
+    rank = np.empty(len(keys), np.int64)
+    rank[np.lexsort(keys.T[::-1])] = np.arange(len(keys))
+    first = rank.reshape(-1, 3).argmin(axis=1)
+    turned = tri[np.arange(len(tri))[:, None], (first[:, None] + np.arange(3)) % 3]
+    return turned[np.lexsort(turned.reshape(len(turned), 9).T[::-1])]
+
+
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int = 10_000, seed: int = 0) -> np.ndarray:
     """(count,3) points drawn uniformly by area from a triangle mesh's surface (seeded, reproducible).
+
+    The draw depends on the triangles only, not on how the mesh numbers them (:func:`canonical_triangles`).
 
     Args:
         vertices: (V,3) metres.
         faces: (F,3) vertex indices.
     """
-    tri = np.asarray(vertices, np.float64)[np.asarray(faces, np.int64)]
+    tri = canonical_triangles(vertices, faces)
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     rng = np.random.default_rng(seed)
     which = rng.choice(len(tri), size=count, p=area / area.sum())

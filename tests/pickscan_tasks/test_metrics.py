@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from pickscan_tasks.metrics import (
     align_trajectory,
+    canonical_triangles,
     chamfer_distance,
     f_score,
     fit_object_alignment,
@@ -176,6 +177,28 @@ def test_surface_samples_follow_area_and_lie_on_the_mesh():
     assert np.all(points[:, 2] == 0)
     assert abs((points[:, 0] > 1).mean() - 0.75) < 0.02
     np.testing.assert_array_equal(points, sample_surface(vertices, faces, 20_000, seed=0))  # seeded
+
+
+def test_canonical_triangles_start_at_the_smallest_corner_and_sort_by_coordinates():
+    vertices = np.array([[1, 0, 0], [0, 0, 0], [0, 1, 0], [2, 2, 0], [0, 1, 1]], float)
+    faces = np.array([[3, 4, 2], [0, 2, 1]])
+    # face [0,2,1] = (1,0,0),(0,1,0),(0,0,0) turns to start at (0,0,0): (0,0,0),(1,0,0),(0,1,0), same winding;
+    # face [3,4,2] = (2,2,0),(0,1,1),(0,1,0) turns to (0,1,0),(2,2,0),(0,1,1); (0,0,0) sorts before (0,1,0)
+    expected = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 0], [2, 2, 0], [0, 1, 1]]], float)
+    np.testing.assert_array_equal(canonical_triangles(vertices, faces), expected)
+    assert canonical_triangles(vertices, np.zeros((0, 3), int)).shape == (0, 3, 3)
+
+
+def test_surface_samples_do_not_depend_on_how_the_mesh_numbers_its_vertices_and_faces():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
+    vertices, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    rng = np.random.default_rng(3)
+    renumber = rng.permutation(len(vertices))  # new index of each old vertex
+    shuffled_vertices = np.empty_like(vertices)
+    shuffled_vertices[renumber] = vertices
+    shuffled_faces = np.roll(renumber[faces], 1, axis=1)[rng.permutation(len(faces))]  # another start corner, order
+    np.testing.assert_array_equal(sample_surface(vertices, faces, 5_000, seed=4), sample_surface(shuffled_vertices, shuffled_faces, 5_000, seed=4))
+    assert not np.array_equal(sample_surface(vertices, faces, 5_000, seed=4), sample_surface(vertices, faces, 5_000, seed=5))
 
 
 def test_a_trajectory_in_another_world_is_aligned_back():
