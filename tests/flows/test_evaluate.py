@@ -11,6 +11,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -343,7 +344,7 @@ def test_benchmark_without_the_disk_it_needs_is_refused_before_generating(tmp_pa
     out = tmp_path / "bench"
     # tiny at 40 frames of 96x128: a scan of 491 520 px x 9.61 and the oracle's first run x 9.22
     assert benchmark_disk_bytes(out, [("tiny", 3)], 40, ("oracle-mask",)) == 4723507 + 4531814
-    monkeypatch.setattr(shutil, "disk_usage", lambda path: shutil._ntuple_diskusage(10**9, 10**9 - 9_000_000, 9_000_000))
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: SimpleNamespace(total=10**9, used=10**9 - 9_000_000, free=9_000_000))
     with pytest.raises(ScanInputError, match=r"bench: the benchmark \(1 scan\(s\), 1 method\(s\)\) needs about 0.0 GB of disk and 0.0 GB are free"):
         benchmark.fn(out, [("tiny", 3)], frames=40, methods=("oracle-mask",))
     assert not out.exists()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+from types import SimpleNamespace
 
 import pytest
 
@@ -14,7 +15,7 @@ def test_require_free_space_names_the_path_and_both_sizes(tmp_path, monkeypatch)
 
     def usage(path):
         seen.append(path)
-        return shutil._ntuple_diskusage(100 * 10**9, 95 * 10**9, 5 * 10**9)
+        return SimpleNamespace(total=100 * 10**9, used=95 * 10**9, free=5 * 10**9)  # shutil.disk_usage's fields
 
     monkeypatch.setattr(shutil, "disk_usage", usage)
     target = tmp_path / "not" / "made" / "yet"
