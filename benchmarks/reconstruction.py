@@ -17,6 +17,7 @@ two-process Dask LocalCluster that the stage starts, and one already running), w
 from __future__ import annotations
 
 import argparse
+import contextlib
 import shutil
 import statistics
 import sys
@@ -125,22 +126,30 @@ def measure_object(store: ScanStore, truth: GroundTruth, record: dict, params: R
 def speedup(store_path: Path, object_ids: list[str], params: ReconstructionParams, repeats: int) -> dict:
     """Median wall seconds of the reconstruction stage over ``repeats``: sequentially, on two threads, on a Dask
     LocalCluster of two processes started by the stage (``--runner dask``, its start-up included) and on such a
-    cluster already running (``--dask-address``; its workers have imported the task module, as after a first job)."""
+    cluster already running (``--dask-address``; its workers have imported the task module, as after a first job).
+
+    The running cluster is started just before its own timing and closed after it: an idle cluster's workers
+    and scheduler keep part of a core busy, which slowed the other configurations' timings."""
     from distributed import Client, LocalCluster
 
     from flows.reconstruct import local_cluster_kwargs, reconstruct_objects
 
     times: dict[str, list[float]] = {"sequential": [], "threads x2": [], "dask x2": [], "dask x2 running": []}
-    with LocalCluster(**local_cluster_kwargs(2)) as cluster, Client(cluster) as client:
-        client.run(__import__, "pickscan_tasks.reconstruction")
-        for _ in range(repeats):
-            for name, runner, workers, address in (("sequential", "threads", 1, None), ("threads x2", "threads", 2, None), ("dask x2", "dask", 2, None), ("dask x2 running", "dask", 2, cluster.scheduler_address)):
-                out = store_path.parent / f"speedup-{name.replace(' ', '-')}"
-                shutil.rmtree(out, ignore_errors=True)
+    for _ in range(repeats):
+        for name, runner, workers in (("sequential", "threads", 1), ("threads x2", "threads", 2), ("dask x2", "dask", 2), ("dask x2 running", "dask", 2)):
+            out = store_path.parent / f"speedup-{name.replace(' ', '-')}"
+            shutil.rmtree(out, ignore_errors=True)
+            with contextlib.ExitStack() as running:
+                address = None
+                if name == "dask x2 running":
+                    cluster = running.enter_context(LocalCluster(**local_cluster_kwargs(2)))
+                    running.enter_context(Client(cluster)).run(__import__, "pickscan_tasks.reconstruction")
+                    address = cluster.scheduler_address
                 started = time.perf_counter()
                 # a fresh output folder changes every object's fingerprint, so nothing comes from the cache
                 reconstruct_objects(store_path, out, object_ids, params, runner, address, workers=workers)
                 times[name].append(time.perf_counter() - started)
+            print(f"  {name}: {times[name][-1]:.1f} s", flush=True)
     return {k: statistics.median(v) for k, v in times.items()}
 
 

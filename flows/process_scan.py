@@ -121,8 +121,8 @@ def downstream_steps(step: _Steps, seeds_ref: StoreRef, candidates: StoreRef, ru
         started = time.perf_counter()
         reconstruct_objects(store_path, run_dir, None, c.reconstruction, runner, dask_address)
         store = ScanStore.open(store_path, mode="r")
-        recomputed = store.root["reconstruction"].attrs["recomputed"]
-        step.timings["reconstruction"] = {"seconds": round(time.perf_counter() - started, 3), "cached": not recomputed, "frames": store.num_frames}
+        attrs = store.root["reconstruction"].attrs
+        step.timings["reconstruction"] = {"seconds": round(time.perf_counter() - started, 3), "cached": not (attrs["recomputed"] or attrs["exported"]), "frames": store.num_frames}
     return objects
 
 

@@ -1,4 +1,5 @@
-"""The reconstruction stage: every object of the ``objects`` group reconstructed by its own task, in parallel.
+"""The reconstruction stage: every object of the ``objects`` group reconstructed by its own task, and its
+BundleSDF folder exported by another, all in parallel.
 
 Threads by default (Prefect's ``ThreadPoolTaskRunner``, one per core); ``runner="dask"`` runs the tasks on a
 Dask cluster through prefect-dask: a ``LocalCluster`` of one single-threaded worker process per core, or
@@ -14,6 +15,7 @@ from prefect.task_runners import ThreadPoolTaskRunner
 
 from pickscan_tasks.common import StoreRef, step_fingerprint
 from pickscan_tasks.config import ReconstructionParams
+from pickscan_tasks.object_exports import BUNDLESDF_GROUP, export_bundlesdf_task
 from pickscan_tasks.reconstruction import object_records, reconstruct_object_task
 from storage.errors import ScanInputError
 from storage.store import ScanStore
@@ -75,24 +77,41 @@ def object_fingerprint(objects_ref: StoreRef, object_id: str, run_dir: str, para
     return step_fingerprint(f"{RECONSTRUCTION_GROUP}/objects/{object_id}", reconstruct_object_task.fn.__module__, objects_ref.fingerprint, object_id, run_dir, params)
 
 
+def bundlesdf_fingerprint(objects_ref: StoreRef, object_id: str, run_dir: str) -> str:
+    """Fingerprint of one object's BundleSDF export: the tracking output, the object, the run folder."""
+    return step_fingerprint(f"{BUNDLESDF_GROUP}/{object_id}", export_bundlesdf_task.fn.__module__, objects_ref.fingerprint, object_id, run_dir)
+
+
 def _is_current(store: ScanStore, run_dir: Path, object_id: str, fingerprint: str) -> bool:
-    """The object's group is complete from these inputs and its exports are on disk (else its cache is refreshed)."""
-    exports = run_dir / "objects" / object_id
-    return store.step_is_complete(f"{RECONSTRUCTION_GROUP}/objects/{object_id}", fingerprint) and (exports / "poses.txt").is_file() and (exports / "bundlesdf" / "cam_K.txt").is_file()
+    """The object's group is complete from these inputs and its pose export is on disk (else its cache is refreshed)."""
+    return store.step_is_complete(f"{RECONSTRUCTION_GROUP}/objects/{object_id}", fingerprint) and (run_dir / "objects" / object_id / "poses.txt").is_file()
+
+
+def _is_exported(store: ScanStore, run_dir: Path, object_id: str, fingerprint: str) -> bool:
+    """The object's BundleSDF group is complete from these inputs and its folder is on disk."""
+    return store.step_is_complete(f"{BUNDLESDF_GROUP}/{object_id}", fingerprint) and (run_dir / "objects" / object_id / "bundlesdf" / "cam_K.txt").is_file()
 
 
 @flow(name="reconstruct-objects", flow_run_name="reconstruct {object_ids}")
-def reconstruct_flow(objects_ref: StoreRef, run_dir: str, object_ids: list[str], stale: list[str], params: ReconstructionParams = ReconstructionParams()) -> list[StoreRef]:
-    """Map :func:`reconstruct_object_task` over ``object_ids`` (the task runner is set by the caller); the
-    ``stale`` ones (not current, see :func:`_is_current`) refresh their cache."""
-    fingerprints = {i: object_fingerprint(objects_ref, i, run_dir, params) for i in object_ids}
-    current = [i for i in object_ids if i not in stale]
-    futures = []  # pydantic models iterate over their fields: everything but the ids is unmapped
-    for ids, refresh in ((stale, True), (current, False)):
-        if ids:
-            futures += reconstruct_object_task.with_options(refresh_cache=refresh).map(unmapped(objects_ref), ids, unmapped(run_dir), unmapped(params), [fingerprints[i] for i in ids])
-    by_id = dict(zip(stale + current, [f.result() for f in futures]))
-    return [by_id[i] for i in object_ids]
+def reconstruct_flow(objects_ref: StoreRef, run_dir: str, object_ids: list[str], stale: list[str], stale_exports: list[str], params: ReconstructionParams = ReconstructionParams()) -> list[StoreRef]:
+    """Map :func:`reconstruct_object_task` and :func:`export_bundlesdf_task` over ``object_ids`` (the task runner
+    is set by the caller); the ``stale`` reconstructions (see :func:`_is_current`) and ``stale_exports`` (see
+    :func:`_is_exported`) refresh their cache. Every reconstruction is submitted before any export, so the
+    longer tasks start first and the exports fill the workers' gaps."""
+    def mapped(task, stale_ids: list[str], fingerprint, *unmapped_args) -> dict[str, object]:
+        futures = {}  # pydantic models iterate over their fields: everything but the ids is unmapped
+        for refresh in (True, False):
+            ids = [i for i in object_ids if (i in stale_ids) == refresh]
+            if ids:
+                submitted = task.with_options(refresh_cache=refresh).map(unmapped(objects_ref), ids, unmapped(run_dir), *map(unmapped, unmapped_args), [fingerprint(i) for i in ids])
+                futures.update(zip(ids, submitted))
+        return futures
+
+    reconstructions = mapped(reconstruct_object_task, stale, lambda i: object_fingerprint(objects_ref, i, run_dir, params), params)
+    exports = mapped(export_bundlesdf_task, stale_exports, lambda i: bundlesdf_fingerprint(objects_ref, i, run_dir))
+    for future in exports.values():
+        future.result()
+    return [reconstructions[i].result() for i in object_ids]
 
 
 def reconstruct_objects(
@@ -109,8 +128,10 @@ def reconstruct_objects(
     Reads ``input/rgb``, ``input/depth``, ``input/K``, ``poses/refined`` (``input/poses`` if absent),
     ``arm/mask`` (optional), ``objects/<id>/mask``, ``objects/<id>/poses`` and the ``objects`` group's records
     (``start``, ``end``, ``best_frame``, ``suppressed``). Writes ``reconstruction/objects/<id>/poses`` (refined
-    object-to-world) with statistics as attributes, the ``reconstruction`` group's attribute ``objects`` (the
-    ids) with ``complete: true`` last, and ``run_dir/objects/<id>/`` (mesh.ply, mesh.glb, poses.txt, bundlesdf/).
+    object-to-world) with statistics as attributes, ``reconstruction/bundlesdf/<id>`` (the export's record), the
+    ``reconstruction`` group's attributes ``objects`` (the ids), ``recomputed`` and ``exported`` (the ids whose
+    reconstruction or export ran rather than came from the cache) with ``complete: true`` last, and
+    ``run_dir/objects/<id>/`` (mesh.ply, mesh.glb, poses.txt, bundlesdf/).
 
     Args:
         object_ids: objects to reconstruct; default every object that is not suppressed.
@@ -131,11 +152,13 @@ def reconstruct_objects(
     objects_ref = StoreRef(store=str(store_path), group="objects", fingerprint=store.root["objects"].attrs["input_fingerprint"])
     group = store.root.require_group(RECONSTRUCTION_GROUP)
     group.attrs.update({"step": RECONSTRUCTION_GROUP, "complete": False})
-    group.require_group("objects")  # made once here, not by parallel tasks racing to create their parent
+    for parent in ("objects", "bundlesdf"):  # made once here, not by parallel tasks racing to create them
+        group.require_group(parent)
     # also recorded, so that the run's timings can say whether anything was recomputed
     recomputed = [i for i in object_ids if not _is_current(store, Path(run_dir), i, object_fingerprint(objects_ref, i, str(run_dir), params))]
+    stale_exports = [i for i in object_ids if not _is_exported(store, Path(run_dir), i, bundlesdf_fingerprint(objects_ref, i, str(run_dir)))]
     task_runner = make_task_runner(runner, dask_address, workers)
-    refs = reconstruct_flow.with_options(task_runner=task_runner)(objects_ref, str(run_dir), list(object_ids), recomputed, params)
-    group.attrs.update({"objects": list(object_ids), "recomputed": recomputed, "runner": runner})
+    refs = reconstruct_flow.with_options(task_runner=task_runner)(objects_ref, str(run_dir), list(object_ids), recomputed, stale_exports, params)
+    group.attrs.update({"objects": list(object_ids), "recomputed": recomputed, "exported": stale_exports, "runner": runner})
     group.attrs["complete"] = True
     return refs

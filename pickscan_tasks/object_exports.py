@@ -13,11 +13,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import shutil
+
 import cv2
 import numpy as np
+from prefect import task
 
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
 from storage.geometry import invert_rigid
 from storage.store import ScanStore
+
+#: The step group of an object's BundleSDF export, ``reconstruction/bundlesdf/<id>`` (no arrays: its attributes
+#: record the inputs it was made from and the frame count).
+BUNDLESDF_GROUP = "reconstruction/bundlesdf"
 
 
 def write_mesh_files(directory: Path, vertices: np.ndarray, faces: np.ndarray, vertex_colors: np.ndarray) -> None:
@@ -64,8 +72,11 @@ def read_poses_txt(path: Path) -> np.ndarray:
 def write_bundlesdf(directory: Path, store: ScanStore, object_id: str, span: tuple[int, int]) -> int:
     """BundleSDF's input folder for frames ``span[0]..span[1]`` of object ``object_id``; returns the frame count.
 
-    Read chunk by chunk from ``input/rgb``, ``input/depth``, ``objects/<id>/mask`` and ``arm/mask``.
+    Read chunk by chunk from ``input/rgb``, ``input/depth``, ``objects/<id>/mask`` and ``arm/mask``. A folder
+    left by an earlier export is replaced, so no frame outside ``span`` stays behind.
     """
+    if directory.exists():
+        shutil.rmtree(directory)
     for sub in ("rgb", "depth", "masks"):
         (directory / sub).mkdir(parents=True, exist_ok=True)
     np.savetxt(directory / "cam_K.txt", store.K, fmt="%.9g")
@@ -87,11 +98,26 @@ def write_bundlesdf(directory: Path, store: ScanStore, object_id: str, span: tup
     return max(0, last - first + 1)
 
 
-def export_object(store: ScanStore, object_id: str, result, T_wc: np.ndarray, directory: Path, record: dict) -> None:
-    """Every export of one object (``result``: a :class:`pickscan_tasks.reconstruction.ObjectReconstruction`) into
-    ``directory``; the mesh files only when the mesh has triangles."""
+def export_reconstruction(result, T_wc: np.ndarray, directory: Path) -> None:
+    """The exports of one object's reconstruction (``result``: a
+    :class:`pickscan_tasks.reconstruction.ObjectReconstruction`) into ``directory``: ``poses.txt``, and the mesh
+    files when the mesh has triangles."""
     directory.mkdir(parents=True, exist_ok=True)
     if len(result.faces):
         write_mesh_files(directory, result.vertices, result.faces, result.vertex_colors)
     write_poses_txt(directory / "poses.txt", object_in_camera(T_wc, result.T_wo))
-    write_bundlesdf(directory / "bundlesdf", store, object_id, (int(record["start"]), int(record["end"])))
+
+
+@task(name="export-bundlesdf", task_run_name="export object {object_id} for BundleSDF", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
+def export_bundlesdf_task(objects_ref: StoreRef, object_id: str, run_dir: str, fingerprint: str) -> StoreRef:
+    """Step group ``reconstruction/bundlesdf/<id>`` (attribute ``frames``) and ``run_dir/objects/<id>/bundlesdf/``.
+
+    A task of its own, beside the object's reconstruction: it needs the tracker's masks only, and its PNG
+    encoding was 40 % of the reconstruction stage's work (8.9-10.1 s an object on paper-1 s0), so the two can
+    run on different workers.
+    """
+    group_name = f"{BUNDLESDF_GROUP}/{object_id}"
+    with writing_step(objects_ref.store, group_name, {}, fingerprint) as (store, _, attrs):
+        record = next(r for r in store.root["objects"].attrs["objects"] if str(r["id"]) == object_id)
+        attrs["frames"] = write_bundlesdf(Path(run_dir) / "objects" / object_id / "bundlesdf", store, object_id, (int(record["start"]), int(record["end"])))
+    return StoreRef(store=objects_ref.store, group=group_name, fingerprint=fingerprint)

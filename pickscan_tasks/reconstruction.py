@@ -640,14 +640,15 @@ def reconstruct_stored_object(store: ScanStore, record: dict, params: Reconstruc
 @task(name="reconstruct-object", task_run_name="reconstruct object {object_id}", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
 def reconstruct_object_task(objects_ref: StoreRef, object_id: str, run_dir: str, params: ReconstructionParams, fingerprint: str) -> StoreRef:
     """Step group ``reconstruction/objects/<id>`` (``poses`` (T,4,4) refined object-to-world, statistics as
-    attributes) and the object's exports in ``run_dir/objects/<id>/`` (see :mod:`pickscan_tasks.object_exports`)."""
-    from pickscan_tasks.object_exports import export_object
+    attributes) and the object's mesh and pose exports in ``run_dir/objects/<id>/`` (see
+    :mod:`pickscan_tasks.object_exports`; its BundleSDF folder is ``export_bundlesdf_task``'s)."""
+    from pickscan_tasks.object_exports import export_reconstruction
 
     group_name = f"reconstruction/objects/{object_id}"
     with writing_step(objects_ref.store, group_name, params.model_dump(mode="json"), fingerprint) as (store, group, attrs):
         record = next(r for r in object_records(store) if str(r["id"]) == object_id)
         result = reconstruct_stored_object(store, record, params)
         group.create_array("poses", data=result.T_wo)
-        export_object(store, object_id, result, camera_poses(store), Path(run_dir) / "objects" / object_id, record)
+        export_reconstruction(result, camera_poses(store), Path(run_dir) / "objects" / object_id)
         attrs.update(result.stats)
     return StoreRef(store=objects_ref.store, group=group_name, fingerprint=fingerprint)

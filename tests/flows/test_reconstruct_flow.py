@@ -99,6 +99,25 @@ def test_threads_reconstruct_and_export_every_object(prefect_server, tiny_scan, 
     assert accuracy["chamfer_m"] < 0.02  # measured 1.3 cm: 96x128 depth, 40-250 px masks, two sides seen
 
 
+def test_a_lost_bundlesdf_folder_is_exported_again_without_reconstructing(prefect_server, tiny_run):
+    from flows.reconstruct import reconstruct_objects
+
+    reconstruct_objects(tiny_run / "scan.zarr", tiny_run, None, ReconstructionParams(), "threads")  # the test above's run
+    store = ScanStore.open(tiny_run / "scan.zarr", mode="r")
+    assert store.root["reconstruction"].attrs["recomputed"] == [] and store.root["reconstruction"].attrs["exported"] == []
+    (record,) = store.root["objects"].attrs["objects"]
+    folder = tiny_run / "objects" / str(record["id"]) / "bundlesdf"
+    (folder / "cam_K.txt").unlink()
+    (folder / "rgb" / "999999.png").write_bytes(b"left by another export")
+    reconstruct_objects(tiny_run / "scan.zarr", tiny_run, None, ReconstructionParams(), "threads")
+    store = ScanStore.open(tiny_run / "scan.zarr", mode="r")
+    assert store.root["reconstruction"].attrs["recomputed"] == [] and store.root["reconstruction"].attrs["exported"] == [str(record["id"])]
+    frames = record["end"] - record["start"] + 1
+    assert store.root[f"reconstruction/bundlesdf/{record['id']}"].attrs["frames"] == frames
+    assert sorted(p.name for p in (folder / "rgb").iterdir()) == [f"{i:06d}.png" for i in range(record["start"], record["end"] + 1)]
+    assert (folder / "cam_K.txt").is_file()
+
+
 def test_dask_runs_the_objects_on_a_two_worker_local_cluster(prefect_server, tiny_run, tmp_path):
     from flows.reconstruct import reconstruct_objects
 
