@@ -11,9 +11,9 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
+import errno
 import shutil
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -69,6 +69,19 @@ def read_poses_txt(path: Path) -> np.ndarray:
     return np.loadtxt(path, comments="#").reshape(-1, 4, 4)
 
 
+#: Free bytes below which a failed PNG write is taken for a full disk (OpenCV gives no error code).
+FULL_DISK_BYTES = 64 * 2**20
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    """``cv2.imwrite`` that raises ``OSError`` when the file could not be written (ENOSPC when the disk is all but
+    full, so that :func:`storage.errors.disk_full` recognises it; EIO otherwise). OpenCV itself only returns
+    False and prints a libpng message, which would leave a half-written folder counted as done."""
+    if not cv2.imwrite(str(path), image):
+        full = shutil.disk_usage(Path(path).parent).free < FULL_DISK_BYTES
+        raise OSError(errno.ENOSPC if full else errno.EIO, "No space left on device" if full else "OpenCV could not write the image", str(path))
+
+
 def write_bundlesdf(directory: Path, store: ScanStore, object_id: str, span: tuple[int, int]) -> int:
     """BundleSDF's input folder for frames ``span[0]..span[1]`` of object ``object_id``; returns the frame count.
 
@@ -92,9 +105,9 @@ def write_bundlesdf(directory: Path, store: ScanStore, object_id: str, span: tup
         millimetres = np.where(np.isfinite(depth), np.clip(np.nan_to_num(depth) * 1000.0 + 0.5, 0, 65535), 0).astype(np.uint16)
         for i in range(b - a):
             name = f"{a + i:06d}.png"
-            cv2.imwrite(str(directory / "rgb" / name), cv2.cvtColor(rgb[i], cv2.COLOR_RGB2BGR))
-            cv2.imwrite(str(directory / "depth" / name), millimetres[i])
-            cv2.imwrite(str(directory / "masks" / name), mask[i].astype(np.uint8) * 255)
+            write_png(directory / "rgb" / name, cv2.cvtColor(rgb[i], cv2.COLOR_RGB2BGR))
+            write_png(directory / "depth" / name, millimetres[i])
+            write_png(directory / "masks" / name, mask[i].astype(np.uint8) * 255)
     return max(0, last - first + 1)
 
 
