@@ -44,8 +44,10 @@ ICP_SCHEDULE_M = (0.04, 0.02, 0.01)
 CHAMFER_TOLERANCE = (0.05, 0.02)
 #: Mask IoU tolerance (relative, absolute): the csv's digits.
 MASK_IOU_TOLERANCE = (1e-4, 1e-4)
-#: Sample draws of a chamfer that disagrees at the first draw (the first included).
-SPREAD_DRAWS = 4
+#: Sample draws of a chamfer that disagrees at the first draw (the first included). Eight, not four: at 35c2df1
+#: gt-arm paper-2 s1's sugar box measured 1.468 cm (seed 0 of pickscan's measure, whose 8 draws span 1.30-1.55)
+#: and this script's first 4 draws spanned only 1.27-1.38; its 8 span 1.27-1.52.
+SPREAD_DRAWS = 8
 
 
 def mean_mask_ious(store: zarr.Group, ids: list[str], instance: zarr.Array, handled: list[int]) -> np.ndarray:
