@@ -14,6 +14,7 @@ from rich.console import Console
 from rich.table import Table
 
 import flows  # noqa: F401  (sets Prefect's environment defaults before Prefect is imported)
+from flows.prefect_server import prestart, prestarted
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="PickScan: discover, track and reconstruct the objects handled in an RGB-D capture.")
 console = Console()
@@ -56,6 +57,11 @@ def _run_guarded(fn, *args, **kwargs):
     from pickscan_tasks.config import ConfigError
     from storage.errors import ScanInputError, disk_full
 
+    from prefect import Flow
+
+    server = prestarted()
+    if server is not None and isinstance(fn, Flow):
+        server.wait_ready()
     hide = _HideBadInputTracebacks()
     for name in ("prefect", "prefect.flow_runs", "prefect.task_runs"):
         logging.getLogger(name).addFilter(hide)
@@ -111,6 +117,7 @@ def ingest(
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Read a capture into a zarr scan store (the first step of every run)."""
+    prestart()  # first: its start-up overlaps the imports below
     shortcuts = {"intrinsics": _parse_intrinsics(intrinsics), "fps": fps}
     cfg = _load(config, [*set_, *(f"ingest.{k}={v}" for k, v in shortcuts.items() if v is not None)])
     from flows.ingest import ingest_flow
@@ -130,11 +137,12 @@ def run(
     dask_address: Annotated[Optional[str], typer.Option(help="Existing Dask scheduler for --runner dask, tcp://HOST:PORT (default: a LocalCluster).")] = None,
 ) -> None:
     """Process a capture: discover the handled objects and track them (every step a cached Prefect task)."""
+    prestart()  # first: its start-up overlaps the imports below
     cfg = _load(config, set_)
     from flows.process_scan import process_scan
     from flows.reconstruct import check_runner_options
 
-    _run_guarded(check_runner_options, runner, dask_address)  # before Prefect's server starts
+    _run_guarded(check_runner_options, runner, dask_address)  # before any work
     result = _run_guarded(process_scan, scan, out, cfg, until, runner, dask_address)
     _print_discovery(out, result)
     if "objects" in result:
@@ -204,6 +212,7 @@ def eval_(
     until: UntilOpt = None,
 ) -> None:
     """Run every method on every scan with ground truth and score it: the paper's results table."""
+    prestart()  # first: its start-up overlaps the imports below
     cfg = _load(config, set_)
     from flows.evaluate import evaluate, parse_methods
     from flows.process_scan import STAGES
@@ -230,6 +239,7 @@ def benchmark(
     workers: Annotated[Optional[int], typer.Option("--workers", min=1, help="Rendering processes per capture.")] = None,
 ) -> None:
     """Generate the developer benchmark (synthetic scans with ground truth) and evaluate it."""
+    prestart()  # first: its start-up overlaps the imports below
     cfg = _load(config, set_)
     from flows.benchmark import benchmark as benchmark_flow
     from flows.benchmark import parse_plan
@@ -260,6 +270,7 @@ def demo(
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the demo's capture and run.")] = Path("demo-output"),
 ) -> None:
     """The main job on the embedded default: generate the `tiny` synthetic capture and discover its objects."""
+    prestart()  # first: its start-up overlaps the imports below
     from flows.process_scan import process_scan
     from pickscan_tasks.config import PickScanConfig
     from pickscan_tasks.synth.config import preset
