@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 from pickscan_tasks.common import STEP_CACHE_POLICY, FramesInOrder, StoreRef, for_each_chunk, writing_step
 from pickscan_tasks.config import ArmParams
 from pickscan_tasks.initial_cloud import load_grid, world_points
+from pickscan_tasks.kernels import colour_bins_into
 from pickscan_tasks.moving import occluders
 from pickscan_tasks.progress import frame_progress
 from storage.errors import ScanInputError
@@ -57,11 +58,12 @@ def colour_bins(rgb: np.ndarray, bins: int) -> np.ndarray:
         (...) int32 indices in [0, LUMA_BINS * bins * bins).
     """
     shape = rgb.shape[:-1]
-    ycc = cv2.cvtColor(np.ascontiguousarray(rgb.reshape(-1, 1, 3)), cv2.COLOR_RGB2YCrCb).reshape(-1, 3).astype(np.int32)
-    y = ycc[:, 0] * LUMA_BINS // 256
-    cr = ycc[:, 1] * bins // 256
-    cb = ycc[:, 2] * bins // 256
-    return ((y * bins + cr) * bins + cb).reshape(shape)
+    out = np.empty(int(np.prod(shape)), np.int32)
+    if out.size:
+        # One long row: OpenCV converts row by row, and an (N,1,3) column of one-pixel rows took 30x longer.
+        ycc = cv2.cvtColor(np.ascontiguousarray(rgb, np.uint8).reshape(1, -1, 3), cv2.COLOR_RGB2YCrCb)
+        colour_bins_into(ycc.reshape(-1, 3), LUMA_BINS, bins, out)
+    return out.reshape(shape)
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Compiled per-pixel loops (numba) for the two lookups every frame of every step makes.
+"""Compiled per-pixel loops (numba) for the lookups every frame of every step makes.
 
 Back-projecting a depth image and interpolating the initial cloud's distance grid at its points run once per
 pixel of every frame in the moving-distance, arm and candidate steps. As numpy/torch array expressions they
@@ -78,3 +78,22 @@ def trilinear_distance_into(points: np.ndarray, values: np.ndarray, origin: np.n
         c10 = values[i1, j, k] * (1 - fz) + values[i1, j, k1] * fz
         c11 = values[i1, j1, k] * (1 - fz) + values[i1, j1, k1] * fz
         out[n] = (c00 * (1 - fy) + c01 * fy) * (1 - fx) + (c10 * (1 - fy) + c11 * fy) * fx + outside
+
+
+@numba.njit(cache=True, nogil=True)
+def colour_bins_into(ycc: np.ndarray, luma_levels: int, chroma_levels: int, out: np.ndarray) -> None:
+    """Histogram bin of each YCrCb pixel, written into ``out``.
+
+    Bin ``(y * L // 256 * C + cr * C // 256) * C + cb * C // 256`` with ``L`` luma and ``C`` chroma levels
+    (integer division), so bins lie in ``[0, L * C * C)``.
+
+    Args:
+        ycc: (N,3) uint8 Y, Cr, Cb (OpenCV's ``COLOR_RGB2YCrCb`` order).
+        luma_levels, chroma_levels: L and C, each at most 256.
+        out: (N,) int32, filled.
+    """
+    for n in range(ycc.shape[0]):
+        y = np.int32(ycc[n, 0]) * luma_levels // 256
+        cr = np.int32(ycc[n, 1]) * chroma_levels // 256
+        cb = np.int32(ycc[n, 2]) * chroma_levels // 256
+        out[n] = (y * chroma_levels + cr) * chroma_levels + cb
