@@ -20,7 +20,7 @@ import numpy as np
 from prefect import task
 from scipy.spatial import cKDTree
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, FramesInOrder, StoreRef, for_each_chunk, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, FramesPrefetched, StoreRef, for_each_chunk, writing_step
 from pickscan_tasks.config import ArmParams
 from pickscan_tasks.initial_cloud import load_grid, world_points
 from pickscan_tasks.kernels import colour_bins_into
@@ -376,7 +376,16 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
     poses = np.asarray(store.root["poses"]["refined"][...])
     h, w = store.frame_size
     min_area = int(round(params.min_area_fraction * h * w))
-    depth, distance, rgb = (FramesInOrder(a) for a in (store.input["depth"], store.root["moving"]["distance"], store.input["rgb"]))
+
+    def references(f: int, lag: int) -> list[int]:
+        """The earlier frames frame f is compared with, ``lag`` frames apart."""
+        return sorted({max(0, f - k * lag) for k in range(1, PERSISTENCE_FRAMES + 1)})
+
+    # Every frame the model reads, announced: they lie in different chunks (one frame a second after the
+    # learning window), and reading them a batch at a time decodes those chunks concurrently, where frame by
+    # frame the learning waited on each in turn (2 of its 5 s on paper-1 s0).
+    wanted = [g for frames, lag_ in ((learn, lag), (later, later_lag)) for f in frames for g in (f, *references(f, lag_))]
+    depth, distance, rgb = (FramesPrefetched(a, wanted) for a in (store.input["depth"], store.root["moving"]["distance"], store.input["rgb"]))
     in_front: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     arm_of: dict[int, np.ndarray] = {}
 
@@ -394,9 +403,8 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
         # from frame to frame, hence several earlier frames). Only the earlier frames' non-arm pixels count: a
         # slow arm overlaps where it was half a second before, and must not be taken for a static object.
         # Before the static end there is no arm, so the induction starts from objects alone.
-        earlier = sorted({max(0, f - k * lag) for k in range(1, PERSISTENCE_FRAMES + 1)})
         reference = []
-        for g in earlier:
+        for g in references(f, lag):
             g_points, g_occluder = occluding(g)
             if g in arm_of:
                 g_occluder = g_occluder & ~arm_of[g]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import bisect
+
 import functools
 import time
 from collections.abc import Iterator
@@ -170,3 +172,30 @@ class FramesInOrder:
         if start != self.start:
             self.block, self.start = np.asarray(self.array[start : start + self.chunk]), start
         return self.block[f - start]
+
+
+class FramesPrefetched:
+    """Single frames of a (T, ...) zarr array, for frames known in advance (``frames``, any order of access).
+
+    The frames are read ``batch`` at a time, with one selection each: such frames usually lie in different
+    chunks, and one selection decodes its chunks concurrently where reading frame by frame decodes them one
+    after another. The last two batches are kept, so memory stays bounded whatever the number of frames.
+    """
+
+    def __init__(self, array: zarr.Array, frames: list[int], batch: int = 64) -> None:
+        self.array = array
+        self.frames = sorted(set(frames))
+        self.batch = batch
+        self.loaded: dict[int, dict[int, np.ndarray]] = {}  # batch index -> frame -> image
+
+    def __getitem__(self, f: int) -> np.ndarray:
+        k = bisect.bisect_left(self.frames, f)
+        if k == len(self.frames) or self.frames[k] != f:
+            raise KeyError(f"frame {f} was not announced")
+        b = k // self.batch
+        if b not in self.loaded:
+            frames = self.frames[b * self.batch : (b + 1) * self.batch]
+            self.loaded[b] = dict(zip(frames, self.array.get_orthogonal_selection((frames,))))
+            for old in [x for x in self.loaded if x not in (b, b - 1)]:
+                del self.loaded[old]
+        return self.loaded[b][f]

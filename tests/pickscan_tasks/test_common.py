@@ -64,3 +64,22 @@ def test_the_real_processing_steps_do_not_import_the_evaluation_measures():
     for step in ("ingest", "arm", "interactions", "tracking", "reconstruction", "oracle"):
         modules = common.code_modules(f"pickscan_tasks.{step}")
         assert "pickscan_tasks.metrics" not in modules and "pickscan_tasks.evaluation" not in modules, step
+
+
+def test_prefetched_frames_read_announced_frames_in_any_order_and_keep_two_batches(tmp_path):
+    import numpy as np
+    import zarr
+
+    data = np.arange(20 * 2 * 3, dtype=np.int16).reshape(20, 2, 3)
+    array = zarr.open_array(str(tmp_path / "a.zarr"), mode="w", shape=data.shape, chunks=(4, 2, 3), dtype="int16")
+    array[:] = data
+    frames = common.FramesPrefetched(array, [19, 0, 3, 7, 8, 15, 3], batch=2)  # unsorted, repeated
+    assert frames.frames == [0, 3, 7, 8, 15, 19]
+    # batches of two announced frames: (0, 3), (7, 8), (15, 19); a read keeps its batch and the one before
+    held = []
+    for f in (7, 0, 19, 3, 8, 15, 0):
+        np.testing.assert_array_equal(frames[f], data[f])
+        held.append(sorted(frames.loaded))
+    assert held == [[1], [0], [2], [0], [0, 1], [1, 2], [0]]
+    with pytest.raises(KeyError, match="frame 5 was not announced"):
+        frames[5]

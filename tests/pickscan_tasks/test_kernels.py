@@ -54,3 +54,15 @@ def test_trilinear_lookup_on_a_grid_one_cell_thick():
     out = np.empty(1, np.float32)
     trilinear_distance_into(np.array([[0.0, 0.25, 0.0]], np.float32), values, np.zeros(3), 1.0, out)
     np.testing.assert_allclose(out, [0.25])
+
+
+def test_colour_bins_pin_luma_and_chroma_levels():
+    from pickscan_tasks.kernels import colour_bins_into
+
+    ycc = np.array([[0, 0, 0], [255, 255, 255], [32, 128, 200], [31, 127, 7]], np.uint8)
+    out = np.empty(4, np.int32)
+    colour_bins_into(ycc, 8, 32, out)
+    # bin = (y*8//256 * 32 + cr*32//256) * 32 + cb*32//256
+    assert out.tolist() == [0, (7 * 32 + 31) * 32 + 31, (1 * 32 + 16) * 32 + 25, (0 * 32 + 15) * 32 + 0]
+    colour_bins_into(ycc, 8, 5, out)  # five chroma levels: 255*5//256 = 4, 128*5//256 = 2, 200*5//256 = 3
+    assert out.tolist() == [0, (7 * 5 + 4) * 5 + 4, (1 * 5 + 2) * 5 + 3, (0 * 5 + 2) * 5 + 0]
