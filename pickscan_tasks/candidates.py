@@ -21,6 +21,7 @@ Deliberate differences from the research code (method reference §4):
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import NamedTuple
 
 import cv2
@@ -30,12 +31,13 @@ from scipy.spatial import cKDTree
 
 from prefect import task
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, for_each_chunk, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, map_chunks_in_processes, writing_step
 from pickscan_tasks.config import CandidateParams, MovingParams
 from pickscan_tasks.initial_cloud import world_points
 from pickscan_tasks.progress import frame_progress
+from storage.store import ScanStore
 
-__all__ = ["BlobChoice", "Candidate", "candidate_mask", "candidates_task", "choose_blob", "fingertip_mask", "fingertip_static_distance", "on_plane", "split_blobs"]
+__all__ = ["BlobChoice", "Candidate", "candidate_mask", "candidates_chunk", "candidates_task", "choose_blob", "fingertip_mask", "fingertip_static_distance", "on_plane", "split_blobs"]
 
 #: Tolerance on the band's row cutoff, so that ``0.1 * 30 = 3.0000000000000004`` does not add a row and
 #: ``2.9999999999999996`` does not lose one.
@@ -408,35 +410,40 @@ def fingertip_static_distance(distance: np.ndarray, fingertips: np.ndarray) -> f
     return float(np.median(d_tips)) if d_tips.size else float("nan")
 
 
+def candidates_chunk(store_path: str, a: int, b: int, params: CandidateParams, moving: MovingParams) -> tuple[np.ndarray, np.ndarray]:
+    """Frames [a, b) of the candidates step: their masks written into ``candidates/mask`` of the store at
+    ``store_path`` (created beforehand), their two signals returned.
+
+    Returns:
+        ``(d_object, d_static)``, (b - a,) float64 metres each (NaN for frames without an arm).
+    """
+    store = ScanStore.open(Path(store_path))
+    poses = np.asarray(store.root["poses"]["refined"][a:b])
+    plane = store.root["initial_cloud"].attrs.get("table_plane")
+    table = None if plane is None else np.asarray(plane)
+    dist_chunk, arm_chunk, depth_chunk = (np.asarray(x[a:b]) for x in (store.root["moving"]["distance"], store.root["arm"]["mask"], store.input["depth"]))
+    out = np.zeros(dist_chunk.shape, bool)
+    d_object, d_static = np.full(b - a, np.nan), np.full(b - a, np.nan)
+    for i in range(b - a):
+        if not arm_chunk[i].any():
+            continue  # no hand, no interaction: the reference's "largest blob" fallback only adds noise
+        points = world_points(depth_chunk[i], store.K, poses[i], moving.depth_trunc_m)
+        with np.errstate(invalid="ignore"):
+            is_moving = dist_chunk[i] >= moving.rho_m
+        out[i], d_object[i] = candidate_mask(is_moving, arm_chunk[i], points, params, table)
+        d_static[i] = fingertip_static_distance(dist_chunk[i], fingertip_mask(arm_chunk[i], params.fingertip_band))
+    store.root["candidates"]["mask"][a:b] = out
+    return d_object, d_static
+
+
 @task(name="candidates", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
 def candidates_task(arm_ref: StoreRef, moving_ref: StoreRef, params: CandidateParams, moving: MovingParams, fingerprint: str) -> StoreRef:
     """``candidates/mask`` (T,h,w) bool and the signals ``candidates/d_static``, ``candidates/d_object`` (T,) metres."""
-    with writing_step(arm_ref.store, "candidates", params.model_dump(mode="json"), fingerprint) as (store, group, _):
-        T = store.num_frames
-        masks = store.create_frame_array(group, "mask", "bool", store.frame_size, fill_value=False)
-        d_static = np.full(T, np.nan)
-        d_object = np.full(T, np.nan)
-        poses = np.asarray(store.root["poses"]["refined"][...])
-        depth, distance, arm = store.input["depth"], store.root["moving"]["distance"], store.root["arm"]["mask"]
-        plane = store.root["initial_cloud"].attrs.get("table_plane")
-        table = None if plane is None else np.asarray(plane)
-        with frame_progress("candidates", T) as advance:
-
-            def work(a: int, b: int) -> None:
-                dist_chunk, arm_chunk, depth_chunk = np.asarray(distance[a:b]), np.asarray(arm[a:b]), depth[a:b]
-                out = np.zeros(dist_chunk.shape, bool)
-                for i in range(b - a):
-                    if not arm_chunk[i].any():
-                        continue  # no hand, no interaction: the reference's "largest blob" fallback only adds noise
-                    points = world_points(depth_chunk[i], store.K, poses[a + i], moving.depth_trunc_m)
-                    with np.errstate(invalid="ignore"):
-                        is_moving = dist_chunk[i] >= moving.rho_m
-                    out[i], d_object[a + i] = candidate_mask(is_moving, arm_chunk[i], points, params, table)
-                    d_static[a + i] = fingertip_static_distance(dist_chunk[i], fingertip_mask(arm_chunk[i], params.fingertip_band))
-                masks[a:b] = out
-                advance(b - a)
-
-            for_each_chunk(store, work)
-        group.create_array("d_static", data=d_static)
-        group.create_array("d_object", data=d_object)
+    with writing_step(arm_ref.store, "candidates", params.model_dump(mode="json"), fingerprint) as (store, group, attrs):
+        store.create_frame_array(group, "mask", "bool", store.frame_size, fill_value=False)
+        with frame_progress("candidates", store.num_frames) as advance:
+            done = map_chunks_in_processes(store, candidates_chunk, params, moving, progress=advance)
+        group.create_array("d_object", data=np.concatenate([d for d, _ in done.results]))
+        group.create_array("d_static", data=np.concatenate([d for _, d in done.results]))
+        attrs["worker_cpu_s"] = done.cpu_s
     return StoreRef(store=arm_ref.store, group="candidates", fingerprint=fingerprint)

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import bisect
-
 import functools
+import multiprocessing
 import time
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import zarr
@@ -126,9 +127,11 @@ def writing_step(store_path: str, step: str, params: dict, fingerprint: str) -> 
     extra: dict = {}
     started, cpu_started = time.perf_counter(), time.process_time()
     yield store, group, extra
-    # cpu_s: the process's CPU time over the step (all threads); on a machine shared with other work the
-    # wall time grows with the load, the CPU time much less.
-    store.mark_complete(step, compute_s=round(time.perf_counter() - started, 3), cpu_s=round(time.process_time() - cpu_started, 3), **extra)
+    # cpu_s: the process's CPU time over the step (all threads) plus what its worker processes report
+    # (``extra["worker_cpu_s"]``); on a machine shared with other work the wall time grows with the load, the
+    # CPU time much less.
+    cpu_s = time.process_time() - cpu_started + extra.pop("worker_cpu_s", 0.0)
+    store.mark_complete(step, compute_s=round(time.perf_counter() - started, 3), cpu_s=round(cpu_s, 3), **extra)
 
 
 def frame_chunks(store: ScanStore, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, int]]:
@@ -152,6 +155,62 @@ def for_each_chunk(store: ScanStore, work, start: int = 0, stop: int | None = No
     with ThreadPoolExecutor(workers or default_workers(), thread_name_prefix="chunk") as pool:
         for future in [pool.submit(work, a, b) for a, b in ranges]:
             future.result()
+
+
+class ChunkResults(NamedTuple):
+    """What :func:`map_chunks_in_processes` returns.
+
+    Attributes:
+        results: ``work``'s return value for each frame range, in range order.
+        cpu_s: CPU seconds the workers spent in ``work`` (their process time, all threads).
+    """
+
+    results: list
+    cpu_s: float
+
+
+def _timed_call(work, *args):
+    started = time.process_time()
+    result = work(*args)
+    return result, time.process_time() - started
+
+
+def map_chunks_in_processes(store: ScanStore, work, *args, progress=None, workers: int | None = None) -> ChunkResults:
+    """``work(store_path, a, b, *args)`` for every chunk-aligned frame range, in worker processes.
+
+    For steps whose per-frame work holds the GIL (many small numpy and scipy calls a frame), where threads do
+    not help: on paper-1 s0's candidates two threads took as long as one (15.5 s), two processes 10.4 s.
+    ``work`` must be a module-level function (workers import it by name); it opens the store at
+    ``store_path`` itself, writes only its own frames' chunks (one writer per chunk) and returns what the
+    step gathers. Workers fork from a server process that has imported ``work``'s module once, so they start
+    in a fraction of a second, and none inherits this process's threads. With one worker, runs here.
+
+    Args:
+        progress: called with the number of frames of each range as it completes.
+        workers: processes (default one per core).
+    """
+    from storage.capture import default_workers
+
+    ranges = list(frame_chunks(store))
+    workers = workers or default_workers()
+    path = str(store.path)
+    if workers == 1 or len(ranges) < 2:
+        timed = []
+        for a, b in ranges:
+            timed.append(_timed_call(work, path, a, b, *args))
+            if progress is not None:
+                progress(b - a)
+    else:
+        context = multiprocessing.get_context("forkserver")
+        context.set_forkserver_preload([work.__module__])
+        with ProcessPoolExecutor(min(workers, len(ranges)), mp_context=context) as pool:
+            futures = {pool.submit(_timed_call, work, path, a, b, *args): b - a for a, b in ranges}
+            for future in as_completed(futures):
+                future.result()  # a failed range fails the step now, not after the others
+                if progress is not None:
+                    progress(futures[future])
+            timed = [f.result() for f in futures]
+    return ChunkResults(results=[r for r, _ in timed], cpu_s=sum(c for _, c in timed))
 
 
 class FramesInOrder:

@@ -83,3 +83,29 @@ def test_prefetched_frames_read_announced_frames_in_any_order_and_keep_two_batch
     assert held == [[1], [0], [2], [0], [0, 1], [1, 2], [0]]
     with pytest.raises(KeyError, match="frame 5 was not announced"):
         frames[5]
+
+
+def _chunk_report(store_path: str, a: int, b: int, scale: int) -> tuple[int, int, int, str]:
+    """A chunk worker for the test below: its range scaled, its process and the store path it was given."""
+    import os
+
+    if a == 4 and scale < 0:
+        raise ValueError(f"frames {a}-{b} refused")
+    return a * scale, b * scale, os.getpid(), store_path
+
+
+def test_chunks_in_processes_return_in_range_order_from_other_processes(tmp_path):
+    import os
+    from types import SimpleNamespace
+
+    store = SimpleNamespace(path=tmp_path / "s.zarr", num_frames=10, frame_ranges=lambda: [(0, 4), (4, 8), (8, 10)])
+    seen = []
+    done = common.map_chunks_in_processes(store, _chunk_report, 3, progress=seen.append, workers=2)
+    assert [r[:2] for r in done.results] == [(0, 12), (12, 24), (24, 30)]
+    assert {r[3] for r in done.results} == {str(tmp_path / "s.zarr")}
+    assert os.getpid() not in {r[2] for r in done.results}
+    assert sorted(seen) == [2, 4, 4] and done.cpu_s >= 0
+    here = common.map_chunks_in_processes(store, _chunk_report, 1, workers=1)
+    assert {r[2] for r in here.results} == {os.getpid()}
+    with pytest.raises(ValueError, match="frames 4-8 refused"):
+        common.map_chunks_in_processes(store, _chunk_report, -1, workers=2)
