@@ -5,6 +5,7 @@ from __future__ import annotations
 import bisect
 import functools
 import multiprocessing
+import multiprocessing.forkserver
 import time
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
@@ -201,9 +202,7 @@ def map_chunks_in_processes(store: ScanStore, work, *args, progress=None, worker
             if progress is not None:
                 progress(b - a)
     else:
-        context = multiprocessing.get_context("forkserver")
-        context.set_forkserver_preload([work.__module__])
-        with ProcessPoolExecutor(min(workers, len(ranges)), mp_context=context) as pool:
+        with ProcessPoolExecutor(min(workers, len(ranges)), mp_context=_worker_context(work)) as pool:
             futures = {pool.submit(_timed_call, work, path, a, b, *args): b - a for a, b in ranges}
             for future in as_completed(futures):
                 future.result()  # a failed range fails the step now, not after the others
@@ -211,6 +210,25 @@ def map_chunks_in_processes(store: ScanStore, work, *args, progress=None, worker
                     progress(futures[future])
             timed = [f.result() for f in futures]
     return ChunkResults(results=[r for r, _ in timed], cpu_s=sum(c for _, c in timed))
+
+
+def _worker_context(work) -> multiprocessing.context.BaseContext:
+    """The fork-server context whose server has imported ``work``'s module (a server already running keeps
+    what it imported, and a worker imports what is missing itself)."""
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload([work.__module__])
+    return context
+
+
+def start_chunk_workers(work) -> None:
+    """Start the server that :func:`map_chunks_in_processes` forks ``work``'s workers from, without waiting for
+    it: it imports ``work``'s module (2-3 s of CPU on two cores, most of it Prefect's and SciPy's imports)
+    while the steps before run, instead of when the step begins. Nothing to do with a single core."""
+    from storage.capture import default_workers
+
+    if default_workers() > 1:
+        _worker_context(work)
+        multiprocessing.forkserver.ensure_running()
 
 
 class FramesInOrder:
