@@ -16,7 +16,7 @@ from flows.ingest import ingest_flow
 from flows.reconstruct import check_runner_options, reconstruct_objects
 from pickscan_tasks.arm import arm_task
 from pickscan_tasks.candidates import candidates_chunk, candidates_task
-from pickscan_tasks.common import StoreRef, start_chunk_workers, step_fingerprint
+from pickscan_tasks.common import StoreRef, start_worker_server, step_fingerprint
 from pickscan_tasks.config import PickScanConfig, dump_config
 from pickscan_tasks.initial_cloud import initial_cloud_task
 from pickscan_tasks.interactions import best_frames_task, interactions_task
@@ -24,7 +24,7 @@ from pickscan_tasks.moving import moving_task
 from pickscan_tasks.odometry import camera_task
 from pickscan_tasks.poses import refine_poses_task
 from pickscan_tasks.static_phase import static_end_task
-from pickscan_tasks.tracking import OBJECTS_GROUP, begin_objects_task, suppress_objects_task, track_object_task
+from pickscan_tasks.tracking import OBJECTS_GROUP, begin_objects_task, suppress_objects_task, track_object, track_object_task
 from storage.capture import default_workers
 from storage.errors import ScanInputError
 from storage.readers import detect_layout
@@ -92,7 +92,7 @@ def scene_steps(step: _Steps, inp: StoreRef, c: PickScanConfig) -> tuple[StoreRe
     """Steps 1–7 on the ingested capture ``inp``: camera, static phase, initial cloud, refined poses, moving
     distance, arm and candidates, all that discovery's seeds and tracking read. Returns the ``static`` and
     ``candidates`` references (the last depends on all the others)."""
-    start_chunk_workers(candidates_chunk)  # its workers' server starts up while the steps before run
+    start_worker_server(candidates_chunk, track_object)  # the workers' server starts up while the steps before run
     # Odometry's parameters concern only captures without poses; elsewhere they must not invalidate the cache.
     has_poses = bool(ScanStore.open(Path(inp.store), mode="r").input.attrs.get("has_poses"))
     camera = step(camera_task, "camera", (inp,), None if has_poses else c.odometry)

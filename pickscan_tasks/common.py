@@ -220,15 +220,29 @@ def _worker_context(work) -> multiprocessing.context.BaseContext:
     return context
 
 
-def start_chunk_workers(work) -> None:
-    """Start the server that :func:`map_chunks_in_processes` forks ``work``'s workers from, without waiting for
-    it: it imports ``work``'s module (2-3 s of CPU on two cores, most of it Prefect's and SciPy's imports)
-    while the steps before run, instead of when the step begins. Nothing to do with a single core."""
+def start_worker_server(*functions) -> None:
+    """Start the server that :func:`map_chunks_in_processes` and :func:`run_in_worker_process` fork their
+    workers from, without waiting for it: it imports the modules of ``functions`` (2-3 s of CPU on two
+    cores, most of it Prefect's and SciPy's imports) while the steps before run, instead of when the first
+    step that needs it begins. Nothing to do with a single core."""
     from storage.capture import default_workers
 
     if default_workers() > 1:
-        _worker_context(work)
+        multiprocessing.get_context("forkserver").set_forkserver_preload(sorted({f.__module__ for f in functions}))
         multiprocessing.forkserver.ensure_running()
+
+
+def run_in_worker_process(work, *args):
+    """``work(*args)`` in a process of its own, forked from the worker server, for a task whose work holds the
+    GIL and runs beside others of its kind (the tracker: two objects tracked on two threads of one process
+    each ran at 75 frames/s on 49 CPU-seconds for 71 s of wall time, paper-1 s0). ``work`` must be a
+    module-level function; its arguments and result are pickled. Runs here with a single core."""
+    from storage.capture import default_workers
+
+    if default_workers() == 1:
+        return work(*args)
+    with ProcessPoolExecutor(1, mp_context=_worker_context(work)) as pool:
+        return pool.submit(work, *args).result()
 
 
 class FramesInOrder:

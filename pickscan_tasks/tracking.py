@@ -53,7 +53,7 @@ from scipy.spatial.transform import Rotation
 
 from pickscan_tasks.arm import ColourModel
 from pickscan_tasks.candidates import fingertip_mask, on_plane
-from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, run_in_worker_process
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.initial_cloud import DistanceGrid, load_grid
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
@@ -1236,6 +1236,11 @@ def track_seed_record(store: ScanStore, seed: dict, params: TrackingParams, rho_
 
 @task(name="track-object", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
 def track_object_task(store_path: str, seed: dict, params: TrackingParams, rho_m: float, fingerprint: str) -> dict:
+    """:func:`track_object` in a worker process (objects track side by side, each holding the GIL)."""
+    return run_in_worker_process(track_object, store_path, seed, params, rho_m)
+
+
+def track_object(store_path: str, seed: dict, params: TrackingParams, rho_m: float) -> dict:
     """Track one object (a record of :func:`read_seeds`); write ``objects/<id>/mask`` and ``objects/<id>/poses``;
     return the tracker's statistics."""
     store = ScanStore.open(Path(store_path))

@@ -109,3 +109,12 @@ def test_chunks_in_processes_return_in_range_order_from_other_processes(tmp_path
     assert {r[2] for r in here.results} == {os.getpid()}
     with pytest.raises(ValueError, match="frames 4-8 refused"):
         common.map_chunks_in_processes(store, _chunk_report, -1, workers=2)
+
+
+def test_run_in_worker_process_returns_from_another_process_and_raises_its_errors():
+    import os
+
+    a, b, pid, path = common.run_in_worker_process(_chunk_report, "x", 1, 2, 5)
+    assert (a, b, path) == (5, 10, "x") and pid != os.getpid()
+    with pytest.raises(ValueError, match="frames 4-8 refused"):
+        common.run_in_worker_process(_chunk_report, "x", 4, 8, -1)
