@@ -114,7 +114,9 @@ def test_chunks_in_processes_return_in_range_order_from_other_processes(tmp_path
 def test_run_in_worker_process_returns_from_another_process_and_raises_its_errors():
     import os
 
+    from storage.capture import default_workers
+
     a, b, pid, path = common.run_in_worker_process(_chunk_report, "x", 1, 2, 5)
-    assert (a, b, path) == (5, 10, "x") and pid != os.getpid()
+    assert (a, b, path) == (5, 10, "x") and (pid != os.getpid()) == (default_workers() > 1)
     with pytest.raises(ValueError, match="frames 4-8 refused"):
         common.run_in_worker_process(_chunk_report, "x", 4, 8, -1)
