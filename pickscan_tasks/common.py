@@ -179,8 +179,9 @@ def _timed_call(work, *args):
 def map_chunks_in_processes(store: ScanStore, work, *args, progress=None, workers: int | None = None) -> ChunkResults:
     """``work(store_path, a, b, *args)`` for every chunk-aligned frame range, in worker processes.
 
-    For steps whose per-frame work holds the GIL (many small numpy and scipy calls a frame), where threads do
-    not help: on paper-1 s0's candidates two threads took as long as one (15.5 s), two processes 10.4 s.
+    For steps whose per-frame work holds the GIL (many small numpy and scipy calls a frame), where threads help
+    little: paper-1 s0's candidates step alone took 14.7 / 11.3 s on two threads and 9.9 / 9.3 s in two
+    processes (alternated runs).
     ``work`` must be a module-level function (workers import it by name); it opens the store at
     ``store_path`` itself, writes only its own frames' chunks (one writer per chunk) and returns what the
     step gathers. Workers fork from a server process that has imported ``work``'s module once, so they start
