@@ -213,11 +213,11 @@ def map_chunks_in_processes(store: ScanStore, work, *args, progress=None, worker
     return ChunkResults(results=[r for r, _ in timed], cpu_s=sum(c for _, c in timed))
 
 
-def _worker_context(work) -> multiprocessing.context.BaseContext:
-    """The fork-server context whose server has imported ``work``'s module (a server already running keeps
-    what it imported, and a worker imports what is missing itself)."""
+def _worker_context(*functions) -> multiprocessing.context.BaseContext:
+    """The fork-server context whose server imports the modules of ``functions`` when it starts (a server
+    already running keeps what it imported, and a worker imports what is missing itself)."""
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload([work.__module__])
+    context.set_forkserver_preload(sorted({f.__module__ for f in functions}))
     return context
 
 
@@ -229,7 +229,7 @@ def start_worker_server(*functions) -> None:
     from storage.capture import default_workers
 
     if default_workers() > 1:
-        multiprocessing.get_context("forkserver").set_forkserver_preload(sorted({f.__module__ for f in functions}))
+        _worker_context(*functions)
         multiprocessing.forkserver.ensure_running()
 
 
