@@ -17,6 +17,7 @@ from typing import Protocol
 
 import cv2
 import numpy as np
+import zarr
 from prefect import task
 from scipy.spatial import cKDTree
 
@@ -132,7 +133,45 @@ _CLOSE = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 _GROUP = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (7, 7))
 
 
-def appearance_arm_mask(rgb: np.ndarray, distance: np.ndarray, model: ColourModel, rho: float, params: ArmParams) -> np.ndarray:
+@dataclass(frozen=True)
+class TablePlane:
+    """The initial cloud's table plane ``(a, b, c, d)`` (unit normal, ``a*x + b*y + c*z + d = 0``, world metres)
+    and the distance from it within which a pixel's point is the table's."""
+
+    plane: np.ndarray
+    tolerance_m: float
+
+    def pixels(self, depth: np.ndarray, K: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """(h,w) bool: the pixels of a (h,w) depth image (metres, NaN without depth) seen from ``pose`` (4,4
+        camera-to-world) whose point lies on the table; the point's signed distance is linear in its depth
+        along the pixel's ray, so no point image is built. ``K`` (3,3) intrinsics, zero skew."""
+        h, w = depth.shape
+        n = np.asarray(pose[:3, :3]).T @ self.plane[:3]  # the plane's normal in the camera frame
+        # the ray (x, y, 1) of pixel (u, v) has x = (u - cx) / fx and y = (v - cy) / fy: its product with n
+        # is a column term plus a row term
+        columns = ((np.arange(w) - K[0, 2]) / K[0, 0] * n[0]).astype(np.float32)
+        rows = ((np.arange(h) - K[1, 2]) / K[1, 1] * n[1] + n[2]).astype(np.float32)
+        with np.errstate(invalid="ignore"):
+            return np.abs(depth * (rows[:, None] + columns[None, :]) + np.float32(self.plane[:3] @ pose[:3, 3] + self.plane[3])) < self.tolerance_m
+
+
+@dataclass(frozen=True)
+class StoreTable:
+    """The table's pixels in a store's frames: :meth:`TablePlane.pixels` on each frame's depth, seen from its
+    refined camera pose."""
+
+    plane: TablePlane
+    depth: zarr.Array  # the store's (T,h,w) float32 depth, metres
+    cameras: np.ndarray  # (T,4,4) camera-to-world
+    K: np.ndarray  # (3,3)
+
+    def frames(self, a: int, b: int) -> np.ndarray:
+        """(b-a,h,w) bool: the table's pixels in frames a..b-1."""
+        depth = np.asarray(self.depth[a:b])
+        return np.stack([self.plane.pixels(d, self.K, pose) for d, pose in zip(depth, self.cameras[a:b])])
+
+
+def appearance_arm_mask(rgb: np.ndarray, distance: np.ndarray, model: ColourModel, rho: float, params: ArmParams, table: np.ndarray | None = None) -> np.ndarray:
     """Arm mask of one frame from its colours and its moving distance.
 
     Args:
@@ -140,6 +179,7 @@ def appearance_arm_mask(rgb: np.ndarray, distance: np.ndarray, model: ColourMode
         distance: (h,w) float distance to the initial cloud, NaN without depth.
         model: the learned colour model.
         rho: moving threshold in metres.
+        table: (h,w) bool pixels on the table (:meth:`TablePlane.pixels`), never arm; None: no table.
 
     Returns:
         (h,w) bool.
@@ -147,8 +187,13 @@ def appearance_arm_mask(rgb: np.ndarray, distance: np.ndarray, model: ColourMode
     h, w = distance.shape
     with np.errstate(invalid="ignore"):
         off_scene = ~(distance < rho)  # moving, or no depth (dark sleeves drop out of LiDAR depth)
+    if table is not None:
+        # table the static phase did not see is off the scene too, and may be the hand's colour (a wooden table)
+        off_scene &= ~table
     arm_colour = model.score(rgb) > params.log_odds
     candidate = cv2.morphologyEx((arm_colour & off_scene).astype(np.uint8), cv2.MORPH_CLOSE, _CLOSE).astype(bool)
+    if table is not None:
+        candidate &= ~table
     # Group fragments a few pixels apart (shading and depth holes split thin forearms) before the area test.
     groups = border_components(cv2.dilate(candidate.astype(np.uint8), _GROUP).astype(bool), 0)
     n, labels = cv2.connectedComponents(groups.astype(np.uint8), connectivity=8)
@@ -174,12 +219,16 @@ class AppearanceSegmenter:
     static_end: int
     rho: float
     params: ArmParams
+    table: StoreTable | None = None
 
     def segment(self, rgb: np.ndarray, distance: np.ndarray, start: int) -> np.ndarray:
         out = np.zeros(distance.shape, bool)
-        for i in range(len(rgb)):
-            if start + i >= self.static_end:
-                out[i] = appearance_arm_mask(rgb[i], distance[i], self.model, self.rho, self.params)
+        first = max(start, self.static_end) - start
+        if first >= len(rgb):
+            return out
+        table = None if self.table is None else self.table.frames(start + first, start + len(rgb))
+        for i in range(first, len(rgb)):
+            out[i] = appearance_arm_mask(rgb[i], distance[i], self.model, self.rho, self.params, None if table is None else table[i - first])
         return out
 
 
@@ -236,6 +285,16 @@ def arm_learning_mask(occluder: np.ndarray, distance: np.ndarray, min_area: int)
     return keep[labels] & occluder
 
 
+def touching(mask: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """(h,w) bool: the pixels of ``mask`` in its groups (8-connected after a 7-pixel dilation, as the arm's
+    fragments are grouped) that hold a ``seeds`` pixel."""
+    n, labels = cv2.connectedComponents(cv2.dilate(mask.astype(np.uint8), _GROUP), connectivity=8)
+    hit = np.zeros(n, bool)
+    hit[labels[seeds & mask]] = True
+    hit[0] = False
+    return hit[labels] & mask
+
+
 def near_points(points: np.ndarray, where: np.ndarray, reference: np.ndarray, radius: float) -> np.ndarray:
     """(h,w) bool: the ``where`` pixels whose point (h,w,3, NaN allowed) lies within ``radius`` of some (M,3)
     reference point; False elsewhere."""
@@ -263,6 +322,8 @@ def scene_and_arm_samples(
     objects_rgb: np.ndarray | None = None,
     max_pixels: int = 400_000,
     seed: int = 0,
+    table_learn: np.ndarray | None = None,
+    table_scene: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The two classes' colour samples from frames whose arm pixels are known.
 
@@ -274,6 +335,8 @@ def scene_and_arm_samples(
             up :data:`OBJECT_SHARE` of the scene samples, since a table's thousands of pixels would otherwise
             drown the colours of the few objects the hand will hold.
         max_pixels: random subsample size per class (seeded).
+        table_learn, table_scene: (n,h,w) and (m,h,w) bool, the table's pixels in those frames, left out of the
+            scene's samples (never tested: :func:`appearance_arm_mask`); None keeps them.
 
     Returns:
         (arm, scene): (N,3) and (M,3) uint8 pixels.
@@ -284,7 +347,8 @@ def scene_and_arm_samples(
         return px[rng.choice(len(px), n, replace=len(px) < n)] if len(px) and n else px[:0]
 
     arm_px = rgb_learn[arm_learn]
-    scene_px = np.concatenate([rgb_scene.reshape(-1, 3), rgb_learn[~arm_learn]])
+    not_arm = ~arm_learn if table_learn is None else ~arm_learn & ~table_learn
+    scene_px = np.concatenate([rgb_scene.reshape(-1, 3) if table_scene is None else rgb_scene[~table_scene], rgb_learn[not_arm]])
     arm_px = sample(arm_px, min(len(arm_px), max_pixels))
     if objects_rgb is not None and len(objects_rgb):
         n_objects = int(OBJECT_SHARE * max_pixels)
@@ -377,9 +441,13 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
     h, w = store.frame_size
     min_area = int(round(params.min_area_fraction * h * w))
 
+    # the static phase's last frames may hold the arm's first sliver (the static step's guard): what is in front
+    # of the scene there is not known to be a static object
+    unsure = static_end - int(round(float(store.root["static"].attrs["params"]["guard_s"]) * store.fps))
+
     def references(f: int, lag: int) -> list[int]:
         """The earlier frames frame f is compared with, ``lag`` frames apart."""
-        return sorted({max(0, f - k * lag) for k in range(1, PERSISTENCE_FRAMES + 1)})
+        return sorted({g for g in (max(0, f - k * lag) for k in range(1, PERSISTENCE_FRAMES + 1)) if not unsure <= g < static_end})
 
     # Every frame the model reads, announced: they lie in different chunks (one frame a second after the
     # learning window), and reading them a batch at a time decodes those chunks concurrently, where frame by
@@ -416,21 +484,32 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
             arm_of.pop(g, None)
         return arm_of[f], persistent
 
-    masks, objects, learn_rgb = [], [], []
+    plane = store.root["initial_cloud"].attrs.get("table_plane")
+    table = None if plane is None or params.table_plane_m <= 0 else TablePlane(np.asarray(plane, np.float64), params.table_plane_m)
+    masks, objects, learn_rgb, table_learn = [], [], [], []
     for f in learn:
         region, persistent = arm_region(f, lag)
         masks.append(region)
         learn_rgb.append(rgb[f])
-        objects.append(rgb[f][persistent])  # static things the cloud missed: their colours are the scene's
+        if table is not None:
+            table_learn.append(table.pixels(depth[f], store.K, poses[f]))
+        # static things the cloud missed: their colours are the scene's; not what is grouped with the arm region,
+        # a slow arm's part still where it was (paper-3 s2: once the whole arm, the hand's skin then scene-coloured)
+        objects.append(rgb[f][persistent & ~touching(persistent | region, region)])
     scene_frames = np.unique(np.linspace(0, max(0, static_end - 1), num=min(static_end, 20)).astype(int))
+    table_scene = None
+    if table is not None:
+        scene_depth = store.input["depth"].get_orthogonal_selection((scene_frames,))
+        table_scene = np.stack([table.pixels(d, store.K, poses[f]) for d, f in zip(scene_depth, scene_frames)])
     arm_px, scene_px = scene_and_arm_samples(
-        np.stack(learn_rgb), np.stack(masks), store.input["rgb"].get_orthogonal_selection((scene_frames,)), objects_rgb=np.concatenate(objects)
+        np.stack(learn_rgb), np.stack(masks), store.input["rgb"].get_orthogonal_selection((scene_frames,)), objects_rgb=np.concatenate(objects),
+        table_learn=np.stack(table_learn) if table is not None else None, table_scene=table_scene,
     )
     model = ColourModel.learn(arm_px, scene_px, params.color_bins)
     if later:
         regions = [rgb[f][arm_region(f, later_lag)[0]] for f in later]
         model = ColourModel.learn(np.concatenate([arm_px, later_arm_colours(regions, model, scene_px)]), scene_px, params.color_bins)
-    return AppearanceSegmenter(model, static_end, rho, params)
+    return AppearanceSegmenter(model, static_end, rho, params, None if table is None else StoreTable(table, store.input["depth"], poses, store.K))
 
 
 @task(name="arm-segmentation", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")

@@ -77,6 +77,12 @@ class ArmParams(Section):
     min_area_fraction: float = Field(200 / REFERENCE_IMAGE_AREA, ge=0, lt=1)
     """Arm components smaller than this fraction of the image are dropped."""
 
+    table_plane_m: float = Field(0.01, ge=0)
+    """Pixels within this distance of the initial cloud's table plane are never arm, and their colours are left
+    out of the scene's: only pixels off the initial scene are ever tested, and table the static phase never saw
+    is off it, in the bare hand's colour on a wooden table (paper-1 s2, every 150th frame with an arm: arm IoU
+    0.917 without, 0.950 with, the worst frame 0.30 against 0.81). 0 keeps them."""
+
 
 class StaticParams(Section):
     """End of the static phase (the first frame with an arm)."""

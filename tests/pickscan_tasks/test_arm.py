@@ -8,14 +8,19 @@ import pytest
 from pickscan_tasks.arm import (
     ColourModel,
     GroundTruthSegmenter,
+    TablePlane,
     appearance_arm_mask,
     arm_learning_mask,
     border_components,
     colour_bins,
     later_arm_colours,
     near_points,
+    scene_and_arm_samples,
+    touching,
 )
+from pickscan_tasks.candidates import on_plane
 from pickscan_tasks.config import ArmParams
+from pickscan_tasks.initial_cloud import world_points
 
 SKIN = (224, 172, 140)
 WOOD = (150, 100, 60)
@@ -66,6 +71,82 @@ def test_appearance_mask_takes_moving_arm_coloured_regions_from_the_border():
     assert not arm[5:10, 5:10].any() and arm.sum() == 300
     distance[45:60, 15:25] = np.nan  # the sleeve loses its depth: still arm (colour + no depth)
     assert appearance_arm_mask(rgb, distance, model, rho=0.02, params=ArmParams())[45:60, 15:25].all()
+
+
+def test_table_pixels_pin():
+    # camera at the origin with the world's axes, the table the plane y = 0.5 (a*x + b*y + c*z + d = 0 with
+    # (0, 1, 0, -0.5)); pixel row v at depth z has y = z (v - cy) / fy: at z = 25 row 4 lies on it, row 3 at
+    # y = 0.25; row 3 at z = 50.4 has y = 0.504, 4 mm off
+    K = np.array([[100.0, 0, 2], [0, 100.0, 2], [0, 0, 1]])
+    depth = np.full((5, 5), 25.0, np.float32)
+    depth[4, 4] = np.nan
+    depth[3, 0] = 50.4
+    table = TablePlane(np.array([0.0, 1.0, 0.0, -0.5]), tolerance_m=0.01)
+    on = table.pixels(depth, K, np.eye(4))
+    assert on[4, :4].all() and not on[4, 4]  # on the plane; no depth is never table
+    assert on[3, 0] and not on[3, 1:].any() and not on[:3].any()
+
+
+def test_table_pixels_agree_with_the_candidates_plane_test_on_world_points():
+    rng = np.random.default_rng(3)
+    K = np.array([[180.0, 0, 95.5], [0, 180.0, 127.5], [0, 0, 1]])
+    pose = np.eye(4)
+    angle = 0.7
+    pose[:3, :3] = [[1, 0, 0], [0, np.cos(angle), -np.sin(angle)], [0, np.sin(angle), np.cos(angle)]]
+    pose[:3, 3] = (0.1, 0.4, 0.2)  # looking down at the plane y = -0.05 from 0.45 m above it
+    plane = np.array([0.0, -1.0, 0.0, -0.05])
+    # depth that puts every pixel on the plane, then noise of up to 3 cm along the ray
+    rays = np.stack(np.meshgrid(np.arange(192), np.arange(256)), axis=-1).astype(np.float64)
+    dirs = np.concatenate([(rays - K[:2, 2]) / [K[0, 0], K[1, 1]], np.ones((256, 192, 1))], axis=-1) @ pose[:3, :3].T
+    z = -(plane[:3] @ pose[:3, 3] + plane[3]) / (dirs @ plane[:3])
+    depth = np.where(z > 0, z + rng.uniform(-0.03, 0.03, z.shape), np.nan).astype(np.float32)
+    table = TablePlane(plane, 0.01)
+    expected = on_plane(world_points(depth, K, pose, 100.0), plane, 0.01)
+    assert 0.1 < expected.mean() < 0.9
+    assert (table.pixels(depth, K, pose) == expected).mean() > 0.999  # float32 rounding at the tolerance only
+
+
+def test_appearance_mask_never_takes_the_table():
+    rgb, distance = _frame()
+    model = ColourModel.learn(np.tile(np.array(SKIN, np.uint8), (100, 1)), np.tile(np.array(WOOD, np.uint8), (100, 1)), 32)
+    rgb[40:60, 25:35] = SKIN  # beside the arm, table the static phase never saw: off the scene, the hand's colour
+    distance[40:60, 25:35] = 0.1
+    table = np.zeros(distance.shape, bool)
+    table[40:60, 25:35] = True
+    assert appearance_arm_mask(rgb, distance, model, rho=0.02, params=ArmParams())[40:60, 25:35].all()  # without the test
+    arm = appearance_arm_mask(rgb, distance, model, rho=0.02, params=ArmParams(), table=table)
+    assert arm[30:60, 15:25].all() and arm.sum() == 300
+
+
+def test_scene_samples_leave_the_table_out():
+    learn = np.empty((1, 4, 4, 3), np.uint8)
+    learn[:] = WOOD
+    learn[0, :2] = SKIN
+    arm = np.zeros((1, 4, 4), bool)
+    arm[0, :2] = True
+    scene = np.empty((1, 4, 4, 3), np.uint8)
+    scene[:] = WOOD
+    scene[0, 0] = GREEN  # a row of an object on the table
+    table = np.ones((1, 4, 4), bool)
+    table[0, 0] = False
+    arm_px, scene_px = scene_and_arm_samples(learn, arm, scene, table_learn=table, table_scene=table)
+    assert (arm_px == SKIN).all() and len(arm_px) == 8
+    assert (scene_px == GREEN).all() and len(scene_px) == 4  # the learning frame's non-arm rows are all table
+    _, with_table = scene_and_arm_samples(learn, arm, scene)
+    assert len(with_table) == 16 + 8
+
+
+def test_touching_takes_the_groups_that_hold_a_seed():
+    mask = np.zeros((30, 30), bool)
+    mask[0:10, 0:10] = True  # a group with a seed
+    mask[12:14, 0:10] = True  # 2 px away: grouped with it (the arm's fragments are grouped by a 7 px dilation)
+    mask[25:30, 25:30] = True  # far away: a group of its own
+    seeds = np.zeros_like(mask)
+    seeds[0, 0] = True
+    out = touching(mask, seeds)
+    assert out[0:10, 0:10].all() and out[12:14, 0:10].all() and not out[25:, 25:].any()
+    assert not out[~mask].any()  # only the mask's own pixels
+    assert not touching(mask, np.zeros_like(mask)).any()
 
 
 def test_learning_mask_bridges_depth_holes_but_never_returns_them():
