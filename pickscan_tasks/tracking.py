@@ -727,20 +727,16 @@ class GeometricTracker:
 
     def _reacquire(self, video: VideoSource, frame: Frame, model: ObjectModel, last: np.ndarray) -> np.ndarray | None:
         """After a failed fit inside the interaction: ICP from the last pose moved so that the model's visible
-        points' centroid lands on the centroid of the frame's candidate points (the hand moved the object on)."""
+        points' centroid lands on the centroid of the frame's candidate points (the hand moved the object on).
+        None without a candidate: the off-scene points near the last pose are then whatever else is off the
+        scene there (the hand's unmasked fringe, the table where the object stood), and ICP accepted poses on
+        them (paper-1 s0's mug after its release: masks of 4000-7700 table pixels)."""
         p = self.params
-        obj_to_cam = invert_rigid(frame.camera) @ last
-        pts = camera_points(frame.depth, video.K)
         sel = frame.candidate & ~frame.arm & np.isfinite(frame.depth)
         if sel.sum() < p.min_inliers:
-            # no candidate: the off-scene, non-arm points near where the object was
-            reach = float(np.linalg.norm(model.points, axis=1).max()) + p.place_margin_m
-            with np.errstate(invalid="ignore"):
-                sel = ~_dilate(frame.arm, p.arm_dilation_px) & (np.asarray(frame.distance, np.float32) >= self.rho_m)
-                sel &= np.linalg.norm(pts - obj_to_cam[:3, 3].astype(np.float32), axis=-1) <= reach
-            if sel.sum() < p.min_inliers:
-                return None
-        target = pts[sel].astype(np.float64).mean(axis=0)
+            return None
+        obj_to_cam = invert_rigid(frame.camera) @ last
+        target = camera_points(frame.depth, video.K)[sel].astype(np.float64).mean(axis=0)
         seen = visible_points(model.points, model.normals, obj_to_cam, video.K, video.h, video.w, p.surface_tolerance_m)
         if not len(seen):
             return None
