@@ -441,9 +441,9 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
     h, w = store.frame_size
     min_area = int(round(params.min_area_fraction * h * w))
 
-    # the static phase's last frames may hold the arm's first sliver (the static step's guard): what is in front
-    # of the scene there is not known to be a static object
-    unsure = static_end - int(round(float(store.root["static"].attrs["params"]["guard_s"]) * store.fps))
+    # the static phase's frames after those fused into the initial cloud may hold the arm's first sliver (the
+    # static step's guard): what is in front of the scene there is not known to be a static object
+    unsure = int(store.root["initial_cloud"].attrs["fused_frames"])
 
     def references(f: int, lag: int) -> list[int]:
         """The earlier frames frame f is compared with, ``lag`` frames apart."""
