@@ -297,8 +297,10 @@ class BestFrameParams(Section):
     iou_threshold: float = Field(0.75, ge=0, le=1)
     """Consecutive candidate masks with IoU above this are stable (reference: 0.75)."""
 
-    rule: Literal["longest_run", "largest_stable"] = "longest_run"
-    """``longest_run`` (the reference): the highest-IoU frame of the longest stable run. ``largest_stable``: the
+    rule: Literal["longest_run", "sized_run", "largest_stable"] = "longest_run"
+    """``longest_run`` (the reference): the highest-IoU frame of the longest stable run. ``sized_run``: the
+    same inside the run with the largest number of pairs times square root of median mask area, so that a
+    small stable piece (of the object, or a hand fragment) does not outlast the whole object. ``largest_stable``: the
     stable frame with the largest candidate mask; it avoids the grasp, when the fingers still cover the
     object, but takes any large wrong blob that stays put (a wall patch beside the hand). Best-frame IoU with
     the true mask, 16 objects of paper-1 s0/s1, paper-2 s0, twice, clutter, lego-grid: longest_run mean 0.73,

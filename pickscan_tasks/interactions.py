@@ -229,7 +229,11 @@ def select_best_frame(masks: np.ndarray, start: int, params: BestFrameParams) ->
 
     * ``largest_stable``: the stable pair whose later frame has the largest mask (ties: the earliest);
     * ``longest_run`` (the reference): the longest run of consecutive stable pairs (ties: the earliest), and
-      inside it the pair with the highest IoU (ties: the earliest), all pairs of the run included.
+      inside it the pair with the highest IoU (ties: the earliest), all pairs of the run included;
+    * ``sized_run``: as ``longest_run``, but runs are ranked by their number of pairs times the square root
+      of the median area of their frames (the later frames of their pairs): a small piece of the object, or
+      of the hand, that stays put for long outranks the whole object only when it lasts longer by the ratio
+      of their linear sizes.
 
     Without a stable pair: the later frame of the highest-IoU pair, flagged ``stable=False``; if no pair has an
     IoU (all masks empty, or a single frame), the frame with the largest mask (ties: the earliest).
@@ -256,6 +260,10 @@ def select_best_frame(masks: np.ndarray, start: int, params: BestFrameParams) ->
             pairs = np.flatnonzero(stable)
             pair = int(pairs[np.argmax(areas[pairs + 1])])  # first maximum: the earliest
             k = int(np.searchsorted(firsts, pair, side="right")) - 1  # the run holding that pair
+        elif params.rule == "sized_run":
+            size = np.array([np.sqrt(np.median(areas[a + 1 : b + 2])) for a, b in zip(firsts, lasts)])
+            k = int(np.argmax((lasts - firsts + 1) * size))  # first maximum: the earliest on ties
+            pair = int(firsts[k]) + int(np.argmax(ious[firsts[k] : lasts[k] + 1]))
         else:
             k = int(np.argmax(lasts - firsts))  # first maximum: the earliest of equally long runs
             pair = int(firsts[k]) + int(np.argmax(ious[firsts[k] : lasts[k] + 1]))  # the run's last pair included

@@ -332,6 +332,26 @@ def test_largest_stable_takes_the_biggest_mask_of_any_stable_pair():
     assert select_best_frame(masks, 10, THRESHOLD).frame == 17  # the reference: the 4-pair run's 1.0
 
 
+SIZED = BestFrameParams(rule="sized_run")
+
+
+def test_sized_run_weighs_run_length_by_the_square_root_of_its_median_area():
+    # sizes 100 96 100 | 5 | 9 x 9: a 2-pair run of ~98 px (score 2 * sqrt(98) = 19.8) and an 8-pair run of
+    # 9 px (score 8 * 3 = 24): the small piece wins. With 5 frames of 9 px (4 pairs, score 12) the big run
+    # wins, and inside it the first of its two 0.96 pairs, where the reference still takes the small run.
+    best = select_best_frame(prefix_masks([100, 96, 100, 5, *[9] * 9]), 0, SIZED)
+    assert best == BestFrame(frame=5, stable=True, run=(5, 12), iou=1.0)
+    masks = prefix_masks([100, 96, 100, 5, *[9] * 5])
+    assert select_best_frame(masks, 0, SIZED) == BestFrame(frame=1, stable=True, run=(1, 2), iou=0.96)
+    assert select_best_frame(masks, 0, THRESHOLD).run == (5, 8)
+
+
+def test_sized_run_ties_go_to_the_earliest_run():
+    # two 1-pair runs of 16 px each (IoU 1.0), separated by an unstable pair
+    best = select_best_frame(prefix_masks([16, 16, 4, 16, 16]), 0, SIZED)
+    assert best == BestFrame(frame=1, stable=True, run=(1, 1), iou=1.0)
+
+
 def test_largest_stable_ties_go_to_the_earliest_and_unstable_frames_never_win():
     # sizes 100 20 | 80 80 | 10 80 80: pairs .2 .25 1.0 .125 .125 1.0 -> frames 3 and 6 tie at 80 px; the
     # 100-px frame 0 is the earlier frame of an unstable pair only
