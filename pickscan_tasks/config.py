@@ -297,14 +297,24 @@ class BestFrameParams(Section):
     iou_threshold: float = Field(0.75, ge=0, le=1)
     """Consecutive candidate masks with IoU above this are stable (reference: 0.75)."""
 
-    rule: Literal["longest_run", "sized_run", "largest_stable"] = "longest_run"
-    """``longest_run`` (the reference): the highest-IoU frame of the longest stable run. ``sized_run``: the
-    same inside the run with the largest number of pairs times square root of median mask area, so that a
-    small stable piece (of the object, or a hand fragment) does not outlast the whole object. ``largest_stable``: the
-    stable frame with the largest candidate mask; it avoids the grasp, when the fingers still cover the
-    object, but takes any large wrong blob that stays put (a wall patch beside the hand). Best-frame IoU with
-    the true mask, 16 objects of paper-1 s0/s1, paper-2 s0, twice, clutter, lego-grid: longest_run mean 0.73,
-    min 0.25; largest_stable mean 0.65, with 0.00 for all three objects of paper-1 s1."""
+    rule: Literal["longest_run", "sized_run", "largest_stable"] = "sized_run"
+    """How the stable frames are ranked (each choice is then tested for having moved: ``min_vacated_frames``).
+    ``longest_run`` (the reference): the highest-IoU frame of each stable run, longest run first.
+    ``sized_run``: the same, runs ranked by their number of pairs times the square root of their median mask
+    area, so that a small stable piece (of the object, or a hand fragment) does not outlast the whole object.
+    ``largest_stable``: every stable frame, largest candidate mask first; it avoids the grasp, when the fingers
+    still cover the object, but ranks first any large wrong blob that stays put (a wall patch beside the hand).
+    Best-frame IoU with the true mask over the 22 interactions of paper-1 s0/s1/s2, paper-2 s1, paper-3 s2,
+    twice, clutter and lego-grid s0, with the moving test: ``sized_run`` mean 0.913, min 0.75;
+    ``longest_run`` 0.848 without the test (tuna 0.00: a hand fragment, sugar box 0.20: a 263-px piece)."""
+
+    min_vacated_frames: int = Field(2, ge=0)
+    """A handled object moves: the best frame is the first of the ranked choices (at most five tried) whose
+    candidate at least this many of the interaction's frames, sampled 15 times a second up to 2 s past its end,
+    see through (most of its points: it left the place it had there). An interaction with no such choice is
+    the hand passing by objects at rest and is dropped (paper-1 s2: the mustard bottle, put down at the image
+    border, "handled" by the retreating hand, 0 frames of 34; the true interactions of eight scans 3 of 36 to
+    219 of 299). It also passes over a wall patch that stays put beside the hand (paper-1 s1). 0: no test."""
 
 
 class EvaluationParams(Section):

@@ -32,8 +32,12 @@ __all__ = [
     "detect_interactions",
     "long_runs",
     "mask_iou",
+    "moved_best_frame",
     "nan_median_filter",
+    "ranked_best_frames",
     "select_best_frame",
+    "seen_through_share",
+    "vacated_frames",
 ]
 
 #: Slack (seconds) on the minimum-duration comparison, so that exactly ``n`` frames at ``fps`` pass a
@@ -221,19 +225,19 @@ class BestFrame:
     iou: float
 
 
-def select_best_frame(masks: np.ndarray, start: int, params: BestFrameParams) -> BestFrame:
-    """The best frame of an interaction, among its stable frames.
+def ranked_best_frames(masks: np.ndarray, start: int, params: BestFrameParams) -> list[BestFrame]:
+    """The choices of an interaction's best frame, best first: one per stable run (per stable pair for
+    ``largest_stable``), or the single unstable fallback.
 
     Pair f = (frame f, frame f+1) (local indices) is stable when its IoU > ``params.iou_threshold`` (strict);
-    a pair's frame is its later frame. By ``params.rule``:
+    a pair's frame is its later frame. A run's choice is its highest-IoU pair (ties: the earliest), all pairs
+    of the run included. By ``params.rule`` the choices are ordered (ties: the earliest first):
 
-    * ``largest_stable``: the stable pair whose later frame has the largest mask (ties: the earliest);
-    * ``longest_run`` (the reference): the longest run of consecutive stable pairs (ties: the earliest), and
-      inside it the pair with the highest IoU (ties: the earliest), all pairs of the run included;
-    * ``sized_run``: as ``longest_run``, but runs are ranked by their number of pairs times the square root
-      of the median area of their frames (the later frames of their pairs): a small piece of the object, or
-      of the hand, that stays put for long outranks the whole object only when it lasts longer by the ratio
-      of their linear sizes.
+    * ``longest_run`` (the reference): by the run's number of pairs;
+    * ``sized_run``: by the run's number of pairs times the square root of the median area of its frames (the
+      later frames of its pairs): a small piece of the object, or of the hand, that stays put for long
+      outranks the whole object only when it lasts longer by the ratio of their linear sizes;
+    * ``largest_stable``: every stable pair, by the area of its later frame.
 
     Without a stable pair: the later frame of the highest-IoU pair, flagged ``stable=False``; if no pair has an
     IoU (all masks empty, or a single frame), the frame with the largest mask (ties: the earliest).
@@ -241,10 +245,10 @@ def select_best_frame(masks: np.ndarray, start: int, params: BestFrameParams) ->
     Args:
         masks: (n, h, w) bool candidate masks of frames ``start .. start + n - 1``, n >= 1.
         start: capture index of ``masks[0]``.
-        params: the IoU threshold.
+        params: the IoU threshold and the rule.
 
     Returns:
-        A :class:`BestFrame` in capture indices.
+        :class:`BestFrame` choices in capture indices, at least one.
     """
     masks = np.asarray(masks, dtype=bool)
     if masks.ndim != 3 or masks.shape[0] == 0:
@@ -258,21 +262,54 @@ def select_best_frame(masks: np.ndarray, start: int, params: BestFrameParams) ->
         lasts = stops - 1
         if params.rule == "largest_stable":
             pairs = np.flatnonzero(stable)
-            pair = int(pairs[np.argmax(areas[pairs + 1])])  # first maximum: the earliest
-            k = int(np.searchsorted(firsts, pair, side="right")) - 1  # the run holding that pair
-        elif params.rule == "sized_run":
-            size = np.array([np.sqrt(np.median(areas[a + 1 : b + 2])) for a, b in zip(firsts, lasts)])
-            k = int(np.argmax((lasts - firsts + 1) * size))  # first maximum: the earliest on ties
-            pair = int(firsts[k]) + int(np.argmax(ious[firsts[k] : lasts[k] + 1]))
+            pairs = pairs[np.argsort(-areas[pairs + 1], kind="stable")]
+            holding = np.searchsorted(firsts, pairs, side="right") - 1  # the run holding each pair
+            return [BestFrame(start + int(p) + 1, True, (start + int(firsts[k]) + 1, start + int(lasts[k]) + 1), float(ious[p])) for p, k in zip(pairs, holding)]
+        length = lasts - firsts + 1
+        if params.rule == "sized_run":
+            score = length * np.array([np.sqrt(np.median(areas[a + 1 : b + 2])) for a, b in zip(firsts, lasts)])
         else:
-            k = int(np.argmax(lasts - firsts))  # first maximum: the earliest of equally long runs
-            pair = int(firsts[k]) + int(np.argmax(ious[firsts[k] : lasts[k] + 1]))  # the run's last pair included
-        run = (start + int(firsts[k]) + 1, start + int(lasts[k]) + 1)
-        return BestFrame(frame=start + pair + 1, stable=True, run=run, iou=float(ious[pair]))
+            score = length.astype(np.float64)
+        choices = []
+        for k in np.argsort(-score, kind="stable"):
+            pair = int(firsts[k]) + int(np.argmax(ious[firsts[k] : lasts[k] + 1]))
+            choices.append(BestFrame(start + pair + 1, True, (start + int(firsts[k]) + 1, start + int(lasts[k]) + 1), float(ious[pair])))
+        return choices
     if np.isfinite(ious).any():
         pair = int(np.nanargmax(ious))
-        return BestFrame(frame=start + pair + 1, stable=False, run=None, iou=float(ious[pair]))
-    return BestFrame(frame=start + int(np.argmax(areas)), stable=False, run=None, iou=float("nan"))
+        return [BestFrame(frame=start + pair + 1, stable=False, run=None, iou=float(ious[pair]))]
+    return [BestFrame(frame=start + int(np.argmax(areas)), stable=False, run=None, iou=float("nan"))]
+
+
+def select_best_frame(masks: np.ndarray, start: int, params: BestFrameParams) -> BestFrame:
+    """The best frame of an interaction: the first of :func:`ranked_best_frames`."""
+    return ranked_best_frames(masks, start, params)[0]
+
+
+def seen_through_share(points: np.ndarray, depth: np.ndarray, K: np.ndarray, camera: np.ndarray, margin_m: float, tolerance_m: float, min_seen: float) -> float:
+    """How much of a place a frame sees through: the share of the world points that its depth passes behind.
+
+    Each (N,3) world point (metres) is projected through ``K`` (3,3) from ``camera`` (4,4 camera-to-world,
+    OpenCV axes) to its nearest pixel of the (h,w) ``depth`` (metres, NaN without depth). The frame sees
+    *through* a point when the depth there is more than ``margin_m`` behind it, *on* it when within
+    ``tolerance_m``; in front of it (a hand, say), out of view or without depth it sees neither.
+
+    Returns:
+        through / (through + on); NaN when fewer than ``min_seen * N`` points are seen through or on.
+    """
+    h, w = depth.shape
+    world_to_camera = np.linalg.inv(camera)
+    cam = points @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
+    z = cam[:, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = np.rint(K[0, 0] * cam[:, 0] / z + K[0, 2])
+        v = np.rint(K[1, 1] * cam[:, 1] / z + K[1, 2])
+        inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        d = depth[np.where(inside, v, 0).astype(np.intp), np.where(inside, u, 0).astype(np.intp)]
+        through = np.count_nonzero(inside & (d > z + margin_m))
+        on = np.count_nonzero(inside & (np.abs(d - z) <= tolerance_m))
+    seen = through + on
+    return through / seen if seen and seen >= min_seen * len(points) else float("nan")
 
 
 @task(name="interactions", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
@@ -292,22 +329,91 @@ def interactions_task(candidates_ref: StoreRef, static_ref: StoreRef, params: In
     return StoreRef(store=candidates_ref.store, group="interactions", fingerprint=fingerprint)
 
 
+#: Rate (frames per second) at which an interaction's frames are tested for its object having left its place,
+#: the seconds after its end that are tested too (a slow put-down), the test's depth margins (metres: a place
+#: is seen through when the depth lies more than the margin behind it, on it within the tolerance) and the
+#: least share of its points a test frame must see either way.
+VACATED_SAMPLE_FPS = 15.0
+VACATED_AFTER_S = 2.0
+VACATED_MARGIN_M = 0.03
+VACATED_TOLERANCE_M = 0.01
+VACATED_MIN_SEEN = 0.3
+
+
+def vacated_frames(store, start: int, end: int, best: int, mask: np.ndarray, enough: int) -> int:
+    """How many sampled frames of an interaction (and :data:`VACATED_AFTER_S` after it) see through most of
+    the points of ``mask`` (h,w bool, the candidate of frame ``best``): the object has left the place it had
+    at its best frame. Counting stops at ``enough``.
+
+    The frames are read a depth chunk at a time, the chunks farthest from the best frame first: the object is
+    farthest from its best-frame place there (at rest before the lift, or put down), so one chunk usually
+    settles it, where reading all of them took 0.75 s per interaction on paper-1 s0."""
+    depth, poses = store.input["depth"], store.root["poses"]["refined"]
+    K = np.asarray(store.K, np.float64)
+    d = np.asarray(depth[best], np.float64)
+    v, u = np.nonzero(mask & np.isfinite(d))
+    if len(v) == 0:
+        return 0
+    z = d[v, u]
+    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    pose = np.asarray(poses[best], np.float64)
+    points = cam @ pose[:3, :3].T + pose[:3, 3]
+    step = max(1, int(round(store.fps / VACATED_SAMPLE_FPS)))
+    frames = np.arange(start, min(store.num_frames, end + 1 + int(round(VACATED_AFTER_S * store.fps))), step)
+    chunk = depth.chunks[0]
+    groups = [frames[frames // chunk == c] for c in np.unique(frames // chunk)]
+    count = 0
+    for group in sorted(groups, key=lambda g: -np.abs(g - best).max()):
+        cameras = np.asarray(poses.get_orthogonal_selection((group,)), np.float64)
+        for image, camera in zip(depth.get_orthogonal_selection((group,)), cameras):
+            count += bool(seen_through_share(points, image, K, camera, VACATED_MARGIN_M, VACATED_TOLERANCE_M, VACATED_MIN_SEEN) > 0.5)
+            if count >= enough:
+                return count
+    return count
+
+
+#: At most this many of an interaction's best-frame choices (:func:`ranked_best_frames`) are tested for having
+#: moved; when none has, the interaction is taken for the hand passing by objects at rest.
+MAX_CHOICES_TESTED = 5
+
+
+def moved_best_frame(store, start: int, end: int, span: np.ndarray, params: BestFrameParams) -> tuple[BestFrame, int | None] | None:
+    """The first of the best-frame choices of an interaction (``span``: (n,h,w) bool candidate masks of its
+    frames ``start..end``) whose object leaves its place (:func:`vacated_frames` at least
+    ``params.min_vacated_frames``), with that count (None when the test is off: the first choice); None when
+    none of the first :data:`MAX_CHOICES_TESTED` moves."""
+    choices = ranked_best_frames(span, start, params)
+    if params.min_vacated_frames <= 0:
+        return choices[0], None
+    for best in choices[:MAX_CHOICES_TESTED]:
+        vacated = vacated_frames(store, start, end, best.frame, span[best.frame - start], params.min_vacated_frames)
+        if vacated >= params.min_vacated_frames:
+            return best, vacated
+    return None
+
+
 @task(name="best-frames", cache_policy=STEP_CACHE_POLICY, persist_result=True, result_serializer="json")
 def best_frames_task(interactions_ref: StoreRef, candidates_ref: StoreRef, params: BestFrameParams, fingerprint: str) -> StoreRef:
-    """Group ``best_frames`` with attribute ``interactions``: ``{id, start, end, best_frame, stable, iou}``.
+    """Group ``best_frames`` with attribute ``interactions``: ``{id, start, end, best_frame, stable, iou,
+    vacated}`` (:func:`moved_best_frame`; ``vacated`` counted up to ``params.min_vacated_frames``).
 
     An interaction whose candidate mask is empty in every frame has nothing to track and is dropped (its
-    period is kept in ``dropped``)."""
+    period is kept in ``dropped``); so is one none of whose best-frame choices leaves its place (the hand
+    passed by objects at rest; kept in ``still`` as ``[start, end]``)."""
     with writing_step(interactions_ref.store, "best_frames", params.model_dump(mode="json"), fingerprint) as (store, _, attrs):
         masks = store.root["candidates"]["mask"]
-        kept, dropped = [], []
+        kept, dropped, still = [], [], []
         for start, end in store.root["interactions"].attrs["periods"]:
             span = np.asarray(masks[start : end + 1])
             if not span.any():
                 dropped.append([start, end])
                 continue
-            best = select_best_frame(span, start, params)
+            found = moved_best_frame(store, start, end, span, params)
+            if found is None:
+                still.append([start, end])
+                continue
+            best, vacated = found
             iou = None if not np.isfinite(best.iou) else round(float(best.iou), 4)
-            kept.append({"id": len(kept), "start": start, "end": end, "best_frame": best.frame, "stable": best.stable, "iou": iou})
-        attrs.update(interactions=kept, dropped=dropped)
+            kept.append({"id": len(kept), "start": start, "end": end, "best_frame": best.frame, "stable": best.stable, "iou": iou, "vacated": vacated})
+        attrs.update(interactions=kept, dropped=dropped, still=still)
     return StoreRef(store=interactions_ref.store, group="best_frames", fingerprint=fingerprint)

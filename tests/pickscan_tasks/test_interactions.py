@@ -8,6 +8,7 @@ import warnings
 
 import numpy as np
 import pytest
+import zarr
 
 from pickscan_tasks.config import BestFrameParams, InteractionParams
 from pickscan_tasks.interactions import (
@@ -17,7 +18,11 @@ from pickscan_tasks.interactions import (
     long_runs,
     mask_iou,
     nan_median_filter,
+    moved_best_frame,
+    ranked_best_frames,
+    seen_through_share,
     select_best_frame,
+    vacated_frames,
 )
 
 NAN = np.nan
@@ -273,7 +278,7 @@ def prefix_masks(sizes) -> np.ndarray:
     return masks
 
 
-THRESHOLD = BestFrameParams()  # 0.75, longest_run (the reference's rule)
+THRESHOLD = BestFrameParams(rule="longest_run")  # 0.75, the reference's rule
 LARGEST = BestFrameParams(rule="largest_stable")
 
 
@@ -362,3 +367,84 @@ def test_largest_stable_ties_go_to_the_earliest_and_unstable_frames_never_win():
 def test_best_frame_is_frozen():
     with pytest.raises(dataclasses.FrozenInstanceError):
         BestFrame(frame=1, stable=True, run=(1, 1), iou=1.0).frame = 2  # type: ignore[misc]
+
+
+# --- seen_through_share, vacated_frames ---------------------------------------------------------------------
+
+PIN_K = np.array([[10.0, 0.0, 2.0], [0.0, 10.0, 2.0], [0.0, 0.0, 1.0]])  # 5x5 image, principal point (2, 2)
+
+
+def test_seen_through_share_counts_through_and_on_and_ignores_the_rest():
+    # five points 1 m in front of an identity camera, at pixels (2,2), (3,2), (2,3), (4,4) and one outside
+    points = np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0], [0.0, 0.1, 1.0], [0.2, 0.2, 1.0], [1.0, 0.0, 1.0]])
+    depth = np.full((5, 5), np.nan)
+    depth[2, 2] = 1.05  # 5 cm behind: through (margin 3 cm)
+    depth[2, 3] = 1.005  # on (tolerance 1 cm)
+    depth[3, 2] = 0.5  # in front (a hand): neither
+    # (4,4) has no depth: neither; the fifth point projects to u = 12: out of view
+    share = seen_through_share(points, depth, PIN_K, np.eye(4), 0.03, 0.01, 0.0)
+    assert share == 0.5
+    assert math.isnan(seen_through_share(points, depth, PIN_K, np.eye(4), 0.03, 0.01, 0.5))  # 2 of 5 seen < 2.5
+    # the camera moved 1 m back along its axis (camera-to-world translation -1 in z): all points 2 m away,
+    # now at the image centre
+    back = np.eye(4)
+    back[2, 3] = -1.0
+    assert seen_through_share(points[:1], np.full((5, 5), 2.1), PIN_K, back, 0.03, 0.01, 0.0) == 1.0
+
+
+class _Store:
+    """What :func:`vacated_frames` reads of a scan store."""
+
+    def __init__(self, depth: np.ndarray, fps: float) -> None:
+        self.input = {"depth": zarr.create_array(zarr.storage.MemoryStore(), data=depth, chunks=(4, *depth.shape[1:]))}
+        poses = np.broadcast_to(np.eye(4), (len(depth), 4, 4)).copy()
+        self.root = {"poses": {"refined": zarr.create_array(zarr.storage.MemoryStore(), data=poses)}}
+        self.K, self.fps, self.num_frames = PIN_K, fps, len(depth)
+
+
+def _depth_with_object(n: int, gone: list[int]) -> np.ndarray:
+    depth = np.full((n, 5, 5), 1.2, np.float32)  # the table, 1.2 m away
+    depth[:, 1:4, 1:4] = 1.0  # the object in front of it, 3x3 pixels
+    depth[gone, 1:4, 1:4] = 1.2  # where it has been taken away
+    return depth
+
+
+def test_vacated_frames_counts_the_sampled_frames_that_see_through_the_best_frames_object():
+    mask = np.zeros((5, 5), bool)
+    mask[1:4, 1:4] = True
+    # 30 frames at 30 fps, sampled every 2nd frame (15 /s), 2 s after the end would reach past the capture
+    store = _Store(_depth_with_object(30, gone=[10, 11, 12, 13, 20]), fps=30.0)
+    assert vacated_frames(store, 0, 29, 5, mask, enough=100) == 3  # frames 10, 12 and 20 are sampled
+    assert vacated_frames(store, 0, 9, 5, mask, enough=100) == 3  # the 2 s after the end are tested too
+    assert vacated_frames(store, 0, 29, 5, mask, enough=2) == 2  # counting stops there
+    store = _Store(_depth_with_object(30, gone=[]), fps=30.0)
+    assert vacated_frames(store, 0, 29, 5, mask, enough=2) == 0  # an object at rest never leaves
+    assert vacated_frames(store, 0, 29, 5, np.zeros((5, 5), bool), enough=2) == 0  # nothing to test
+
+
+def test_ranked_best_frames_orders_the_runs_by_the_rule():
+    # runs: pairs 0-1 of ~98 px (2 pairs), pairs 4-7 of 9 px (4 pairs); sized_run: 19.8 > 12
+    masks = prefix_masks([100, 96, 100, 5, *[9] * 5])
+    assert [b.frame for b in ranked_best_frames(masks, 0, SIZED)] == [1, 5]
+    assert [b.frame for b in ranked_best_frames(masks, 0, THRESHOLD)] == [5, 1]
+    assert [b.frame for b in ranked_best_frames(masks, 0, LARGEST)] == [2, 1, 5, 6, 7, 8]  # ties: the earliest
+    assert ranked_best_frames(prefix_masks([100, 10]), 0, SIZED) == [BestFrame(frame=1, stable=False, run=None, iou=0.1)]
+
+
+def test_moved_best_frame_passes_over_a_choice_that_never_leaves_its_place():
+    # 30 frames at 30 fps. Frames 0-9: a 5-px patch in the top row, always there (a wall patch: 9 stable pairs,
+    # score 9 * sqrt(5) = 20.1); frame 10 empty; frames 11-15: the 3x3 object (4 pairs, score 12), taken away
+    # in frames 20-25 (sampled: 20, 22, 24)
+    depth = _depth_with_object(30, gone=list(range(20, 26)))
+    depth[:, 0, :] = 1.0
+    store = _Store(depth, fps=30.0)
+    span = np.zeros((30, 5, 5), bool)
+    span[0:10, 0, :] = True
+    span[11:16, 1:4, 1:4] = True
+    params = BestFrameParams()
+    assert select_best_frame(span, 0, params).frame == 1  # the patch ranks first
+    best, vacated = moved_best_frame(store, 0, 29, span, params)
+    assert (best.frame, best.run, vacated) == (12, (12, 15), 2)
+    assert moved_best_frame(store, 0, 29, span, BestFrameParams(min_vacated_frames=0)) == (select_best_frame(span, 0, params), None)
+    still = _Store(_depth_with_object(30, gone=[]), fps=30.0)
+    assert moved_best_frame(still, 0, 29, span, params) is None
