@@ -306,7 +306,7 @@ class BestFrameParams(Section):
     still cover the object, but ranks first any large wrong blob that stays put (a wall patch beside the hand).
     Best-frame IoU with the true mask over the 22 interactions of paper-1 s0/s1/s2, paper-2 s1, paper-3 s2,
     twice, clutter and lego-grid s0, with the moving test: ``sized_run`` mean 0.913, min 0.75;
-    ``longest_run`` 0.848 without the test (tuna 0.00: a hand fragment, sugar box 0.20: a 263-px piece)."""
+    ``longest_run`` 0.852 without the test (tuna 0.00: a hand fragment, sugar box 0.20: a 263-px piece)."""
 
     min_vacated_frames: int = Field(2, ge=0)
     """A handled object moves: the best frame is the first of the ranked choices (at most five tried) whose
