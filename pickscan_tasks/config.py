@@ -275,10 +275,13 @@ class InteractionParams(Section):
     min_duration_s: float = Field(100 / 60, ge=0)
     """Shorter interactions are dropped (reference: more than 100 frames at 60 fps)."""
 
-    merge_gap_s: float = Field(1.0, ge=0)
+    merge_gap_s: float = Field(1.5, ge=0)
     """Interactions separated by a gap shorter than this are one: putting an object down and grasping the
     next takes longer (the hand travels between them), while a hand that hides the held object from the
-    camera for a moment can make δ dip below the band."""
+    camera for a moment can make δ dip below the band, and one that leaves the view for a moment closes the
+    interaction (``hand_absent_s``). Measured gaps on the twelve benchmark scans: within one handling up to
+    1.25 s (paper-3 s1's tuna can, the arm at the image border for 70 frames), between two handlings from 2.25 s
+    (paper-3 s1, where the pudding box's end is found late); 1.0 s split paper-3 s1's tuna can in two."""
 
     hand_absent_s: float = Field(0.5, gt=0)
     """An interaction ends when no arm is seen for this long (the hand left the view after putting the object
