@@ -123,6 +123,9 @@ def border_components(mask: np.ndarray, min_area: int) -> np.ndarray:
 PERSISTENCE_S = 0.5
 PERSISTENCE_FRAMES = 4
 
+#: Arm-coloured groups this close (pixels) to a group that reaches the border are the arm too.
+REACH_PX = 30
+
 #: Share of the scene colour samples given to static objects the initial cloud missed.
 OBJECT_SHARE = 0.2
 
@@ -195,7 +198,16 @@ def appearance_arm_mask(rgb: np.ndarray, distance: np.ndarray, model: ColourMode
     if table is not None:
         candidate &= ~table
     # Group fragments a few pixels apart (shading and depth holes split thin forearms) before the area test.
-    groups = border_components(cv2.dilate(candidate.astype(np.uint8), _GROUP).astype(bool), 0)
+    grouped = cv2.dilate(candidate.astype(np.uint8), _GROUP).astype(bool)
+    groups = border_components(grouped, 0)
+    if groups.any() and (grouped & ~groups).any():
+        # a hand cut off from its sleeve by the object it holds: the groups near a border-reaching one
+        n_all, all_labels = cv2.connectedComponents(grouped.astype(np.uint8), connectivity=8)
+        near = cv2.distanceTransform((~groups).astype(np.uint8), cv2.DIST_L2, 3) <= REACH_PX
+        hit = np.zeros(n_all, bool)
+        hit[all_labels[near & grouped]] = True
+        hit[0] = False
+        groups |= hit[all_labels]
     n, labels = cv2.connectedComponents(groups.astype(np.uint8), connectivity=8)
     area = np.bincount(labels[candidate], minlength=n)
     area[0] = 0

@@ -73,6 +73,22 @@ def test_appearance_mask_takes_moving_arm_coloured_regions_from_the_border():
     assert appearance_arm_mask(rgb, distance, model, rho=0.02, params=ArmParams())[45:60, 15:25].all()
 
 
+def test_appearance_mask_takes_a_hand_cut_off_from_its_sleeve_by_the_held_object():
+    rgb = np.empty((120, 100, 3), np.uint8)
+    rgb[:] = WOOD
+    distance = np.full((120, 100), 0.001, np.float32)  # static table
+    rgb[90:120, 40:60] = BLUE  # the sleeve, from the bottom edge
+    rgb[70:90, 35:65] = WOOD  # the held object (not arm-coloured), between sleeve and hand
+    rgb[55:70, 40:60] = SKIN  # the hand, 20 px from the sleeve, nowhere near the border
+    rgb[20:30, 75:85] = SKIN  # skin-coloured, off the scene, 54 px from the sleeve's group, off the border
+    distance[5:120, 35:90] = 0.1
+    arm_px = np.concatenate([np.tile(np.array(c, np.uint8), (100, 1)) for c in (SKIN, BLUE)])
+    model = ColourModel.learn(arm_px, np.tile(np.array(WOOD, np.uint8), (100, 1)), 32)
+    arm = appearance_arm_mask(rgb, distance, model, rho=0.02, params=ArmParams())
+    assert arm[90:120, 40:60].all() and arm[55:70, 40:60].all()
+    assert not arm[70:90].any() and not arm[20:30, 75:85].any()
+
+
 def test_table_pixels_pin():
     # camera at the origin with the world's axes, the table the plane y = 0.5 (a*x + b*y + c*z + d = 0 with
     # (0, 1, 0, -0.5)); pixel row v at depth z has y = z (v - cy) / fy: at z = 25 row 4 lies on it, row 3 at
