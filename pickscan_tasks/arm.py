@@ -197,24 +197,22 @@ def appearance_arm_mask(rgb: np.ndarray, distance: np.ndarray, model: ColourMode
     candidate = cv2.morphologyEx((arm_colour & off_scene).astype(np.uint8), cv2.MORPH_CLOSE, _CLOSE).astype(bool)
     if table is not None:
         candidate &= ~table
-    # Group fragments a few pixels apart (shading and depth holes split thin forearms) before the area test.
-    grouped = cv2.dilate(candidate.astype(np.uint8), _GROUP).astype(bool)
-    groups = border_components(grouped, 0)
-    if groups.any() and (grouped & ~groups).any():
-        # a hand cut off from its sleeve by the object it holds: the groups near a border-reaching one
-        n_all, all_labels = cv2.connectedComponents(grouped.astype(np.uint8), connectivity=8)
-        near = cv2.distanceTransform((~groups).astype(np.uint8), cv2.DIST_L2, 3) <= REACH_PX
-        hit = np.zeros(n_all, bool)
-        hit[all_labels[near & grouped]] = True
-        hit[0] = False
-        groups |= hit[all_labels]
-    n, labels = cv2.connectedComponents(groups.astype(np.uint8), connectivity=8)
+    # Group fragments a few pixels apart (shading and depth holes split thin forearms) before the area test; the
+    # groups that reach the border are the arm, and those near one: a hand cut off from its sleeve by the
+    # object it holds.
+    grouped = cv2.dilate(candidate.astype(np.uint8), _GROUP)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(grouped, connectivity=8)
+    keep = _near_border(stats, h, w)
+    keep[0] = False
+    if keep.any() and not keep[1:].all():
+        near = cv2.distanceTransform((~keep[labels]).astype(np.uint8), cv2.DIST_L2, 3) <= REACH_PX
+        keep[labels[near]] = True
+        keep[0] = False
     area = np.bincount(labels[candidate], minlength=n)
-    area[0] = 0
     # Every region of arm size counts: a hand wrapped around a held object is often cut off from its sleeve
     # by the object (keeping only regions comparable to the largest lost it: arm IoU 0.877 -> 0.882 on
     # paper-1 s0 and 0.858 -> 0.865 on paper-2 s0 without that rule, precision unchanged at 0.997/0.993).
-    keep = area >= int(round(params.min_area_fraction * h * w))
+    keep &= area >= int(round(params.min_area_fraction * h * w))
     arm = candidate & keep[labels]
     # A depth-less colour blob alone is not an arm: require real moving pixels in it.
     with np.errstate(invalid="ignore"):

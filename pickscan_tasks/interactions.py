@@ -1,7 +1,8 @@
 """Steps 8 and 9 (reference steps 6 and 7): interaction periods from the fingertip signals, and the best
 frame of each interaction from the stability of its candidate masks.
 
-Pure functions on numpy arrays; no Prefect, no store access. Frame indices are positions in the capture.
+Pure functions on numpy arrays, and the Prefect tasks that run them on the store (with :func:`vacated_frames`,
+which reads the depth and poses it tests). Frame indices are positions in the capture.
 
 Deliberate differences from the research code (method reference §4):
     * the median filter ignores NaN and truncates its window at the ends (``scipy.signal.medfilt`` zero-pads,
@@ -24,7 +25,9 @@ from prefect import task
 
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
 from pickscan_tasks.config import BestFrameParams, InteractionParams
+from pickscan_tasks.initial_cloud import world_points
 from pickscan_tasks.masks import masks_iou
+from storage.geometry import invert_rigid, nearest_pixels
 
 __all__ = [
     "BestFrame",
@@ -298,16 +301,13 @@ def seen_through_share(points: np.ndarray, depth: np.ndarray, K: np.ndarray, cam
         through / (through + on); NaN when fewer than ``min_seen * N`` points are seen through or on.
     """
     h, w = depth.shape
-    world_to_camera = np.linalg.inv(camera)
+    world_to_camera = invert_rigid(camera)
     cam = points @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
-    z = cam[:, 2]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        u = np.rint(K[0, 0] * cam[:, 0] / z + K[0, 2])
-        v = np.rint(K[1, 1] * cam[:, 1] / z + K[1, 2])
-        inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        d = depth[np.where(inside, v, 0).astype(np.intp), np.where(inside, u, 0).astype(np.intp)]
-        through = np.count_nonzero(inside & (d > z + margin_m))
-        on = np.count_nonzero(inside & (np.abs(d - z) <= tolerance_m))
+    u, v, inside = nearest_pixels(cam, K, h, w)
+    d = depth[v, u]
+    with np.errstate(invalid="ignore"):
+        through = np.count_nonzero(inside & (d > cam[:, 2] + margin_m))
+        on = np.count_nonzero(inside & (np.abs(d - cam[:, 2]) <= tolerance_m))
     seen = through + on
     return through / seen if seen and seen >= min_seen * len(points) else float("nan")
 
@@ -350,14 +350,10 @@ def vacated_frames(store, start: int, end: int, best: int, mask: np.ndarray, eno
     settles it, where reading all of them took 0.75 s per interaction on paper-1 s0."""
     depth, poses = store.input["depth"], store.root["poses"]["refined"]
     K = np.asarray(store.K, np.float64)
-    d = np.asarray(depth[best], np.float64)
-    v, u = np.nonzero(mask & np.isfinite(d))
-    if len(v) == 0:
+    points = world_points(np.asarray(depth[best]), K, np.asarray(poses[best]), np.inf)[mask].astype(np.float64)
+    points = points[np.isfinite(points).all(axis=1)]
+    if len(points) == 0:
         return 0
-    z = d[v, u]
-    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=1)
-    pose = np.asarray(poses[best], np.float64)
-    points = cam @ pose[:3, :3].T + pose[:3, 3]
     step = max(1, int(round(store.fps / VACATED_SAMPLE_FPS)))
     frames = np.arange(start, min(store.num_frames, end + 1 + int(round(VACATED_AFTER_S * store.fps))), step)
     chunk = depth.chunks[0]

@@ -58,7 +58,7 @@ from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.initial_cloud import DistanceGrid, load_grid
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
 from pickscan_tasks.oracle import STEP as ORACLE_STEP
-from storage.geometry import invert_rigid, unit_rays
+from storage.geometry import invert_rigid, nearest_pixels, unit_rays
 from storage.store import ScanStore
 
 __all__ = [
@@ -208,21 +208,6 @@ def image_normals(points: np.ndarray, where: np.ndarray | None = None) -> np.nda
     return n
 
 
-def project(points_cam: np.ndarray, K: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Nearest pixels of camera-frame points.
-
-    Returns:
-        ``(u, v, ok)``: (N,) int64 column and row (0 where not ``ok``) and (N,) bool: in front of the camera
-        (z > 1 cm) and inside the image.
-    """
-    z = points_cam[:, 2]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        u = np.rint(K[0, 0] * points_cam[:, 0] / z + K[0, 2])
-        v = np.rint(K[1, 1] * points_cam[:, 1] / z + K[1, 2])
-    ok = (z > 0.01) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    return np.where(ok, u, 0).astype(np.int64), np.where(ok, v, 0).astype(np.int64), ok
-
-
 def render_depth(points_cam: np.ndarray, K: np.ndarray, h: int, w: int, spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Z-buffer of a point model: per pixel the depth of the nearest point, splatted so that points
     ``spacing_m`` apart leave no holes.
@@ -237,7 +222,7 @@ def render_depth(points_cam: np.ndarray, K: np.ndarray, h: int, w: int, spacing_
         ``(depth, raw)``: (h,w) float32 splatted depth and the unsplatted one (one pixel per point), inf where
         nothing renders.
     """
-    u, v, ok = project(points_cam, K, h, w)
+    u, v, ok = nearest_pixels(points_cam, K, h, w)
     raw = np.full(h * w, np.inf, np.float32)
     if not ok.any():
         return raw.reshape(h, w), raw.reshape(h, w)
@@ -272,7 +257,7 @@ def visible_points(model: np.ndarray, model_normals: np.ndarray, obj_to_cam: np.
     """Indices of the model points seen at ``obj_to_cam``: inside the image, facing the camera and not behind
     the model's own nearer surface (z within ``tolerance_m`` of the z-buffer at their pixel)."""
     cam = model @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3]
-    u, v, ok = project(cam, K, h, w)
+    u, v, ok = nearest_pixels(cam, K, h, w)
     facing = ((model_normals @ obj_to_cam[:3, :3].T) * cam).sum(axis=1) < 0
     zbuf = np.full(h * w, np.inf)
     np.minimum.at(zbuf, (v * w + u)[ok], cam[ok, 2])
@@ -646,7 +631,7 @@ class GeometricTracker:
         hc, wc = view.rendered.shape
         seen = visible_points(model.points, model.normals, obj_to_cam, view.K, hc, wc, p.surface_tolerance_m)
         # points behind the hand are not expected to match: they do not count against the inlier fraction
-        u, v, _ = project(model.points[seen] @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3], view.K, hc, wc)
+        u, v, _ = nearest_pixels(model.points[seen] @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3], view.K, hc, wc)
         seen = seen[~view.arm[v, u]]
         if len(seen) > p.icp_points:
             seen = seen[:: int(np.ceil(len(seen) / p.icp_points))]
@@ -857,7 +842,7 @@ class GeometricTracker:
             f = video.frame(t)
             w2c = invert_rigid(f.camera)
             cam = place.points @ w2c[:3, :3].T + w2c[:3, 3]
-            u, v, ok = project(cam, video.K, video.h, video.w)
+            u, v, ok = nearest_pixels(cam, video.K, video.h, video.w)
             ok &= ~f.arm[v, u]
             d = f.depth[v, u].astype(np.float64)
             with np.errstate(invalid="ignore"):

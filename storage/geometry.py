@@ -109,6 +109,21 @@ def project_points(K: np.ndarray, world_to_camera: np.ndarray, points: np.ndarra
     return np.stack([u, v], axis=1)
 
 
+def nearest_pixels(points_cam: np.ndarray, K: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest pixels of (N,3) camera-frame points (metres, OpenCV axes) through ``K`` (3,3) in an h x w image.
+
+    Returns:
+        ``(u, v, ok)``: (N,) int64 column and row (0 where not ``ok``) and (N,) bool: in front of the camera
+        (z > 1 cm) and inside the image.
+    """
+    z = points_cam[:, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = np.rint(K[0, 0] * points_cam[:, 0] / z + K[0, 2])
+        v = np.rint(K[1, 1] * points_cam[:, 1] / z + K[1, 2])
+    ok = (z > 0.01) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    return np.where(ok, u, 0).astype(np.int64), np.where(ok, v, 0).astype(np.int64), ok
+
+
 @lru_cache(maxsize=8)
 def _unit_rays_cached(K_bytes: bytes, h: int, w: int) -> np.ndarray:
     K = np.frombuffer(K_bytes, np.float64).reshape(3, 3)
