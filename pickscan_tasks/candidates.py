@@ -26,7 +26,6 @@ from typing import NamedTuple
 
 import cv2
 import numpy as np
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from prefect import task
@@ -34,6 +33,7 @@ from prefect import task
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, map_chunks_in_processes, writing_step
 from pickscan_tasks.config import CandidateParams, MovingParams
 from pickscan_tasks.initial_cloud import world_points
+from pickscan_tasks.kernels import blob_boxes_into, edge_neighbours_into, grow_blob_inplace, label_blobs_into, plane_and_edges_into
 from pickscan_tasks.progress import frame_progress
 from storage.store import ScanStore
 
@@ -42,11 +42,6 @@ __all__ = ["BlobChoice", "Candidate", "candidate_mask", "candidates_chunk", "can
 #: Tolerance on the band's row cutoff, so that ``0.1 * 30 = 3.0000000000000004`` does not add a row and
 #: ``2.9999999999999996`` does not lose one.
 _CUTOFF_EPS = 1e-9
-
-_STRUCTURES = {
-    4: ndimage.generate_binary_structure(2, 1),  # the cross: edge neighbours only (reference)
-    8: np.ones((3, 3), dtype=bool),
-}
 
 
 def fingertip_mask(arm: np.ndarray, band: float) -> np.ndarray:
@@ -89,27 +84,14 @@ def split_blobs(mask: np.ndarray, min_area_px: int, connectivity: int) -> tuple[
         ``(labels, K)``: (h, w) int32 with 0 = background and 1..K in raster scan order of each kept
         component's first pixel, and the number K of kept components.
     """
-    try:
-        structure = _STRUCTURES[connectivity]
-    except KeyError:
-        raise ValueError(f"connectivity must be 4 or 8, got {connectivity!r}") from None
+    if connectivity not in (4, 8):
+        raise ValueError(f"connectivity must be 4 or 8, got {connectivity!r}")
     mask = np.asarray(mask, dtype=bool)
     if mask.ndim != 2:
         raise ValueError(f"mask must be (h, w), got shape {mask.shape}")
-    # ndimage.label numbers components in raster order of their first pixel, so a renumbering through a
-    # monotone lookup table keeps the scan order.
-    labels, n = ndimage.label(mask, structure=structure, output=np.int32)
-    if n == 0:
-        return labels, 0
-    areas = np.bincount(labels[mask], minlength=n + 1)  # over the mask's pixels only: 5x faster than all
-    keep = areas >= min_area_px
-    keep[0] = False
-    count = int(keep.sum())
-    if count == n:
-        return labels, count
-    lut = np.zeros(n + 1, dtype=np.int32)
-    lut[keep] = np.arange(1, count + 1, dtype=np.int32)
-    return lut[labels], count
+    labels = np.empty(mask.shape, np.int32)
+    count = label_blobs_into(np.ascontiguousarray(mask), connectivity == 8, int(min_area_px), labels)
+    return labels, count
 
 
 def _gather(points: np.ndarray, pixels: np.ndarray) -> np.ndarray:
@@ -175,28 +157,19 @@ def choose_blob(labels: np.ndarray, count: int, points: np.ndarray, fingertips: 
     tips = _finite_points(points, np.asarray(fingertips, dtype=bool))
     if count <= 0:
         return BlobChoice(0, float("inf") if tips.shape[0] else float("nan"))
-    flat_labels = labels.reshape(-1)
-    pixel = np.flatnonzero(flat_labels != 0)  # flatnonzero of a bool array is much faster than of int32
-    pts = _gather(points, pixel)
-    valid = _exists(pts)
-    pts, lab = np.compress(valid, pts, axis=0), np.compress(valid, np.take(flat_labels, pixel))
-    n_points = np.bincount(lab, minlength=count + 1)[: count + 1]
+    labels = np.ascontiguousarray(labels, np.int32)
+    n_points = np.empty(count + 1, np.int64)
+    lo32, hi32 = np.empty((count + 1, 3), np.float32), np.empty((count + 1, 3), np.float32)
+    blob_boxes_into(labels, np.ascontiguousarray(points, np.float32), n_points, lo32, hi32)
     if not n_points[1:].any():
         return BlobChoice(0, float("inf") if tips.shape[0] else float("nan"))
     if tips.shape[0] == 0:
         return BlobChoice(int(np.argmax(n_points[1:])) + 1, float("nan"))  # argmax: the lowest label on ties
-    # Group the blob points by label once (stable sort keeps raster order inside a blob), then one tree per
-    # blob: a loop over the few blobs, never over pixels.
-    order = np.argsort(lab, kind="stable")
-    pts = np.take(pts, order, axis=0)
-    bounds = np.concatenate(([0], np.cumsum(n_points[1:])))
-    present = np.flatnonzero(n_points[1:])
     # Exact pruning: the median distance to a blob's axis-aligned bounding box is a lower bound of d(b). Blobs
     # are visited by increasing bound, and one whose bound already exceeds the best d(b) is skipped, so the
     # usual frame (the held object touches the hand, the others are far) builds a single tree.
-    coords = np.ascontiguousarray(pts.T)  # reduceat along a contiguous axis is ~10x faster
-    lo = np.minimum.reduceat(coords, bounds[present], axis=1).T.astype(np.float64)
-    hi = np.maximum.reduceat(coords, bounds[present], axis=1).T.astype(np.float64)
+    present = np.flatnonzero(n_points[1:]) + 1
+    lo, hi = lo32[present].astype(np.float64), hi32[present].astype(np.float64)
     t = tips.astype(np.float64)
     sq = np.zeros((present.size, t.shape[0]))
     for a in range(3):  # per axis, so that the temporaries are (blobs, tips), not (blobs, tips, 3)
@@ -211,19 +184,11 @@ def choose_blob(labels: np.ndarray, count: int, points: np.ndarray, fingertips: 
         if lower[i] > best * (1 + 1e-9) + 1e-12:
             break
         b = present[i]
-        blob = pts[bounds[b] : bounds[b + 1]]
-        mean_d[b] = np.median(_tree(blob).query(tips, k=1)[0])
-        best = min(best, mean_d[b])
+        mean_d[b - 1] = np.median(_tree(_finite_points(points, labels == b)).query(tips, k=1)[0])
+        best = min(best, mean_d[b - 1])
     if best > max_distance:  # nothing near the fingertips: better no candidate than the wall behind the hand
         return BlobChoice(0, float(best))
     return BlobChoice(int(np.argmin(mean_d)) + 1, float(best))
-
-
-def _squared_gap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(h,w) squared distances between two (h,w,3) point images, NaN where either has no point; per coordinate,
-    since a sum over a length-3 last axis is several times slower."""
-    d = a - b
-    return d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
 
 
 def depth_edges(points: np.ndarray, max_gap: float) -> np.ndarray:
@@ -232,16 +197,17 @@ def depth_edges(points: np.ndarray, max_gap: float) -> np.ndarray:
     Args:
         points: (h,w,3) world points, NaN without depth (NaN neighbours do not make an edge).
     """
+    return _table_and_edges(points, None, 0.0, max_gap)[1]
+
+
+def _table_and_edges(points: np.ndarray, plane: np.ndarray | None, tolerance: float, max_gap: float) -> tuple[np.ndarray | None, np.ndarray]:
+    """(:func:`on_plane` or None without a plane or tolerance, :func:`depth_edges`) of a point image, in one
+    compiled pass (0.7 ms a frame as numpy expressions, paper-1 s0)."""
     h, w, _ = points.shape
-    edge = np.zeros((h, w), bool)
-    with np.errstate(invalid="ignore"):
-        gx = _squared_gap(points[:, 1:], points[:, :-1]) > max_gap * max_gap
-        gy = _squared_gap(points[1:], points[:-1]) > max_gap * max_gap
-    edge[:, 1:] |= gx
-    edge[:, :-1] |= gx
-    edge[1:] |= gy
-    edge[:-1] |= gy
-    return edge
+    table, edges = np.empty((h, w), bool), np.empty((h, w), bool)
+    use_plane = plane is not None and tolerance > 0
+    plane_and_edges_into(np.ascontiguousarray(points, np.float32), np.asarray(plane if use_plane else np.zeros(4), np.float64), float(tolerance) if use_plane else 0.0, float(max_gap), table, edges)
+    return (table if use_plane else None), edges
 
 
 class Candidate(NamedTuple):
@@ -292,10 +258,9 @@ def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, para
         kernel = np.ones((2 * r + 1, 2 * r + 1), dtype=np.uint8)
         removed = cv2.dilate(arm.view(np.uint8), kernel).view(bool)
     free = moving & ~removed
-    table = on_plane(points, table_plane, params.table_plane_m) if table_plane is not None and params.table_plane_m > 0 else None
+    table, edges = _table_and_edges(points, table_plane, params.table_plane_m, params.depth_edge_m)
     if table is not None:
         free &= ~table
-    edges = depth_edges(points, params.depth_edge_m)
     objects = free & ~edges
     min_area = int(round(params.min_blob_fraction * h * w))
     labels, count = split_blobs(objects, min_area, params.connectivity)
@@ -317,10 +282,6 @@ def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, para
     return Candidate(blob, choice.distance)
 
 
-#: The 8 neighbour offsets (dy, dx).
-_NEIGHBOURS_8 = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
-
-
 def grow_blob(blob: np.ndarray, allowed: np.ndarray, points: np.ndarray, steps: int, max_gap: float) -> np.ndarray:
     """Grow ``blob`` by up to ``steps`` pixels into ``allowed`` pixels that continue its surface.
 
@@ -338,37 +299,10 @@ def grow_blob(blob: np.ndarray, allowed: np.ndarray, points: np.ndarray, steps: 
     Returns:
         (h,w) bool, a superset of ``blob``.
     """
-    if not blob.any() or steps <= 0:
-        return blob.copy()
-    h, w = blob.shape
-    rows, cols = np.flatnonzero(blob.any(axis=1)), np.flatnonzero(blob.any(axis=0))
-    # work in the blob's box grown by steps + 1 (a one-pixel frame of "not allowed" stops growth at the edge)
-    y0, y1 = rows[0] - steps - 1, rows[-1] + steps + 2
-    x0, x1 = cols[0] - steps - 1, cols[-1] + steps + 2
-    pad = ((max(0, -y0), max(0, y1 - h)), (max(0, -x0), max(0, x1 - w)))
-    crop = (slice(max(0, y0), min(h, y1)), slice(max(0, x0), min(w, x1)))
-    grown = np.pad(blob[crop], pad)
-    ok = np.pad(allowed[crop], pad)
-    pts = np.pad(points[crop], (*pad, (0, 0)), constant_values=np.nan)
-    depthless = ~np.isfinite(pts[..., 2])
-    limit = max_gap * max_gap
-    H, W = grown.shape
-    inner = (slice(1, H - 1), slice(1, W - 1))
-    neighbours = [(slice(1 + dy, H - 1 + dy), slice(1 + dx, W - 1 + dx)) for dy, dx in _NEIGHBOURS_8]
-    with np.errstate(invalid="ignore"):
-        close = [_squared_gap(pts[inner], pts[nb]) <= limit for nb in neighbours]
-    for _ in range(steps):
-        vouching = grown & ~depthless
-        add = np.zeros((H - 2, W - 2), bool)
-        for nb, near in zip(neighbours, close):
-            add |= grown[nb] & (depthless[inner] | (vouching[nb] & near))
-        add &= ok[inner] & ~grown[inner]
-        if not add.any():
-            break
-        grown[inner] |= add
-    out = blob.copy()
-    out[crop] = grown[pad[0][0] : H - pad[0][1], pad[1][0] : W - pad[1][1]]
-    return out
+    grown = np.array(blob, dtype=bool, order="C")
+    if steps > 0 and grown.any():
+        grow_blob_inplace(grown, np.ascontiguousarray(allowed, bool), np.ascontiguousarray(points, np.float32), int(steps), float(max_gap))
+    return grown
 
 
 def edge_neighbours(blob: np.ndarray, allowed: np.ndarray, points: np.ndarray, max_gap: float) -> np.ndarray:
@@ -384,17 +318,9 @@ def edge_neighbours(blob: np.ndarray, allowed: np.ndarray, points: np.ndarray, m
     Returns:
         (h,w) bool, disjoint from ``blob``.
     """
-    out = np.zeros(blob.shape, bool)
-    with np.errstate(invalid="ignore"):
-        for axis in (0, 1):
-            n = blob.shape[axis]
-            a, b = [slice(None)] * 2, [slice(None)] * 2
-            a[axis], b[axis] = slice(0, n - 1), slice(1, n)
-            a, b = tuple(a), tuple(b)
-            close = _squared_gap(points[a], points[b]) <= max_gap * max_gap
-            out[a] |= blob[b] & allowed[a] & close  # the pixel before a blob pixel
-            out[b] |= blob[a] & allowed[b] & close  # the pixel after one
-    return out & ~blob
+    out = np.empty(blob.shape, bool)
+    edge_neighbours_into(np.ascontiguousarray(blob, bool), np.ascontiguousarray(allowed, bool), np.ascontiguousarray(points, np.float32), float(max_gap), out)
+    return out
 
 
 def fingertip_static_distance(distance: np.ndarray, fingertips: np.ndarray) -> float:

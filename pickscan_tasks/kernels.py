@@ -6,6 +6,11 @@ make a dozen passes over (h*w, 3) temporaries; as one loop each they make one, a
 corner cells in place. Measured on paper-1 s0 (192x256, 431x132x415 grid, 2 busy cores): 2.3 ms a frame for
 both against 9-12 ms for ``cv2.transform`` + torch's ``grid_sample``, equal to 1e-6 m.
 
+The candidate step's per-frame image operations (the table and depth-edge tests, blob labelling, the blobs'
+bounding boxes, growing the chosen blob back over its outline) are loops here too: as numpy and scipy calls
+they made about twenty passes a frame; paper-1 s0's candidate masks are identical and the step took 19.4
+instead of 24 CPU-seconds.
+
 The kernels release the GIL (``nogil``), so the steps' chunk threads run them in parallel, and are cached on
 disk after their first compilation (about 2 s).
 """
@@ -97,3 +102,220 @@ def colour_bins_into(ycc: np.ndarray, luma_levels: int, chroma_levels: int, out:
         cr = np.int32(ycc[n, 1]) * chroma_levels // 256
         cb = np.int32(ycc[n, 2]) * chroma_levels // 256
         out[n] = (y * chroma_levels + cr) * chroma_levels + cb
+
+
+@numba.njit(cache=True, nogil=True)
+def _squared_gap32(points: np.ndarray, v0: int, u0: int, v1: int, u1: int) -> np.float32:
+    """Squared distance between the points of pixels (v0,u0) and (v1,u1), in float32 like the numpy
+    expressions it replaced (NaN when either has no point)."""
+    d0 = points[v0, u0, 0] - points[v1, u1, 0]
+    d1 = points[v0, u0, 1] - points[v1, u1, 1]
+    d2 = points[v0, u0, 2] - points[v1, u1, 2]
+    return d0 * d0 + d1 * d1 + d2 * d2
+
+
+@numba.njit(cache=True, nogil=True)
+def plane_and_edges_into(points: np.ndarray, plane: np.ndarray, plane_tolerance: float, max_gap: float, on_plane: np.ndarray, edges: np.ndarray) -> None:
+    """The table pixels and the depth-edge pixels of one point image, in one pass.
+
+    ``on_plane[v,u]``: ``|a*x + b*y + c*z + d| < plane_tolerance`` for ``plane = (a,b,c,d)`` (all False when
+    ``plane_tolerance <= 0``). ``edges[v,u]``: the pixel's point is more than ``max_gap`` from the point of a
+    4-neighbour. Pixels without a point (NaN) are neither. Arithmetic is float32, as in numpy on float32 points.
+
+    Args:
+        points: (h,w,3) float32 world points in metres, NaN without depth.
+        plane: (4,) float64.
+        on_plane, edges: (h,w) bool, filled.
+    """
+    h, w = on_plane.shape
+    a, b, c, d = np.float32(plane[0]), np.float32(plane[1]), np.float32(plane[2]), np.float32(plane[3])
+    tol = np.float32(plane_tolerance)
+    limit = np.float32(max_gap * max_gap)
+    for v in range(h):
+        for u in range(w):
+            on_plane[v, u] = plane_tolerance > 0 and abs(points[v, u, 0] * a + points[v, u, 1] * b + points[v, u, 2] * c + d) < tol
+            edges[v, u] = False
+    for v in range(h):
+        for u in range(w):
+            if u + 1 < w and _squared_gap32(points, v, u + 1, v, u) > limit:
+                edges[v, u] = True
+                edges[v, u + 1] = True
+            if v + 1 < h and _squared_gap32(points, v + 1, u, v, u) > limit:
+                edges[v, u] = True
+                edges[v + 1, u] = True
+
+
+@numba.njit(cache=True, nogil=True)
+def edge_neighbours_into(blob: np.ndarray, allowed: np.ndarray, points: np.ndarray, max_gap: float, out: np.ndarray) -> None:
+    """``out``: the ``allowed`` pixels outside ``blob``, 4-adjacent to a blob pixel whose point is within
+    ``max_gap`` metres of theirs (float32 arithmetic; NaN is never within).
+
+    Args:
+        blob, allowed: (h,w) bool; points: (h,w,3) float32; out: (h,w) bool, filled.
+    """
+    h, w = blob.shape
+    limit = np.float32(max_gap * max_gap)
+    for v in range(h):
+        for u in range(w):
+            out[v, u] = False
+            if blob[v, u] or not allowed[v, u]:
+                continue
+            if u > 0 and blob[v, u - 1] and _squared_gap32(points, v, u, v, u - 1) <= limit:
+                out[v, u] = True
+            elif u + 1 < w and blob[v, u + 1] and _squared_gap32(points, v, u, v, u + 1) <= limit:
+                out[v, u] = True
+            elif v > 0 and blob[v - 1, u] and _squared_gap32(points, v, u, v - 1, u) <= limit:
+                out[v, u] = True
+            elif v + 1 < h and blob[v + 1, u] and _squared_gap32(points, v, u, v + 1, u) <= limit:
+                out[v, u] = True
+
+
+@numba.njit(cache=True, nogil=True)
+def grow_blob_inplace(grown: np.ndarray, allowed: np.ndarray, points: np.ndarray, steps: int, max_gap: float) -> None:
+    """Grow the bool mask ``grown`` in place by up to ``steps`` rings of 8-adjacent ``allowed`` pixels that
+    continue its surface (see :func:`pickscan_tasks.candidates.grow_blob`).
+
+    A pixel joins at step s when a pixel of step s-1's mask is 8-adjacent to it and either the pixel has no
+    point, or the neighbour has one within ``max_gap`` metres of the pixel's (float32 arithmetic). Only the
+    previous step's new pixels can add one (a pixel next to an older one would have joined already), so each
+    step visits the last ring only.
+
+    Args:
+        grown: (h,w) bool, updated; allowed: (h,w) bool; points: (h,w,3) float32, NaN without depth.
+    """
+    h, w = grown.shape
+    limit = np.float32(max_gap * max_gap)
+    frontier = np.empty(h * w, np.int64)
+    ring = np.empty(h * w, np.int64)
+    n_frontier = 0
+    for v in range(h):
+        for u in range(w):
+            if grown[v, u]:
+                frontier[n_frontier] = v * w + u
+                n_frontier += 1
+    for _ in range(steps):
+        n_ring = 0
+        for k in range(n_frontier):
+            qv, qu = frontier[k] // w, frontier[k] % w
+            q_has_point = np.isfinite(points[qv, qu, 2])
+            for dv in range(-1, 2):
+                pv = qv + dv
+                if pv < 0 or pv >= h:
+                    continue
+                for du in range(-1, 2):
+                    pu = qu + du
+                    if pu < 0 or pu >= w or grown[pv, pu] or not allowed[pv, pu]:
+                        continue
+                    if not np.isfinite(points[pv, pu, 2]) or (q_has_point and _squared_gap32(points, pv, pu, qv, qu) <= limit):
+                        grown[pv, pu] = True  # marks it for this step's other neighbours too: joins once
+                        ring[n_ring] = pv * w + pu
+                        n_ring += 1
+        if n_ring == 0:
+            break
+        frontier, ring = ring, frontier
+        n_frontier = n_ring
+
+
+@numba.njit(cache=True, nogil=True)
+def blob_boxes_into(labels: np.ndarray, points: np.ndarray, n_points: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+    """Per blob, the number of its pixels with a point and the axis-aligned bounding box of those points.
+
+    Args:
+        labels: (h,w) int32, 0 = background, blobs 1..K.
+        points: (h,w,3) float32 world points, NaN without depth (a pixel has a point when x, y, z are finite).
+        n_points: (K+1,) int64, filled (entry 0 unused, left 0).
+        lo, hi: (K+1,3) float32, filled with the per-blob minimum and maximum (+inf / -inf for a blob
+            without points).
+    """
+    n_points[:] = 0
+    lo[:] = np.inf
+    hi[:] = -np.inf
+    h, w = labels.shape
+    for v in range(h):
+        for u in range(w):
+            b = labels[v, u]
+            if b <= 0 or b >= n_points.shape[0]:  # background (or a label beyond K: ignored)
+                continue
+            x, y, z = points[v, u, 0], points[v, u, 1], points[v, u, 2]
+            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+                continue
+            n_points[b] += 1
+            lo[b, 0], lo[b, 1], lo[b, 2] = min(lo[b, 0], x), min(lo[b, 1], y), min(lo[b, 2], z)
+            hi[b, 0], hi[b, 1], hi[b, 2] = max(hi[b, 0], x), max(hi[b, 1], y), max(hi[b, 2], z)
+
+
+@numba.njit(cache=True, nogil=True)
+def _root(parent: np.ndarray, a: int) -> int:
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]  # path halving
+        a = parent[a]
+    return a
+
+
+@numba.njit(cache=True, nogil=True)
+def label_blobs_into(mask: np.ndarray, eight: bool, min_area: int, labels: np.ndarray) -> int:
+    """Connected components of ``mask`` with at least ``min_area`` pixels, numbered 1..K in raster order of
+    each component's first pixel (scipy's ``ndimage.label`` order), written into ``labels``.
+
+    Two passes with a union-find over provisional labels, then one that counts and one that numbers.
+
+    Args:
+        mask: (h,w) bool.
+        eight: 8-connectivity (edges and corners) if True, else 4 (edges only).
+        labels: (h,w) int32, filled (0 = background or a dropped component).
+
+    Returns:
+        K.
+    """
+    h, w = mask.shape
+    parent = np.empty(h * w + 1, np.int32)
+    provisional = 0
+    for v in range(h):
+        for u in range(w):
+            labels[v, u] = 0
+            if not mask[v, u]:
+                continue
+            best = 0
+            for dv, du in ((0, -1), (-1, 0), (-1, -1), (-1, 1)):
+                if not eight and dv != 0 and du != 0:
+                    continue
+                nv, nu = v + dv, u + du
+                if nv < 0 or nu < 0 or nu >= w:
+                    continue
+                other = labels[nv, nu]
+                if other == 0:
+                    continue
+                other = _root(parent, other)
+                if best == 0:
+                    best = other
+                elif other != best:
+                    lo_, hi_ = min(best, other), max(best, other)
+                    parent[hi_] = lo_
+                    best = lo_
+            if best == 0:
+                provisional += 1
+                parent[provisional] = provisional
+                best = provisional
+            labels[v, u] = best
+    area = np.zeros(provisional + 1, np.int64)
+    for v in range(h):
+        for u in range(w):
+            if labels[v, u]:
+                r = _root(parent, labels[v, u])
+                labels[v, u] = r
+                area[r] += 1
+    final = np.full(provisional + 1, -1, np.int32)  # -1: not numbered yet
+    count = 0
+    for v in range(h):
+        for u in range(w):
+            r = labels[v, u]
+            if r == 0:
+                continue
+            if final[r] < 0:
+                if area[r] >= min_area:
+                    count += 1
+                    final[r] = count
+                else:
+                    final[r] = 0
+            labels[v, u] = final[r]
+    return count

@@ -66,3 +66,79 @@ def test_colour_bins_pin_luma_and_chroma_levels():
     assert out.tolist() == [0, (7 * 32 + 31) * 32 + 31, (1 * 32 + 16) * 32 + 25, (0 * 32 + 15) * 32 + 0]
     colour_bins_into(ycc, 8, 5, out)  # five chroma levels: 255*5//256 = 4, 128*5//256 = 2, 200*5//256 = 3
     assert out.tolist() == [0, (7 * 5 + 4) * 5 + 4, (1 * 5 + 2) * 5 + 3, (0 * 5 + 2) * 5 + 0]
+
+
+def test_blob_labels_match_scipy_on_random_masks():
+    from scipy import ndimage
+
+    from pickscan_tasks.kernels import label_blobs_into
+
+    rng = np.random.default_rng(3)
+    for trial in range(40):
+        mask = rng.random((23, 31)) < rng.uniform(0.2, 0.7)  # dense enough for U shapes that merge late
+        for eight in (False, True):
+            structure = np.ones((3, 3), bool) if eight else ndimage.generate_binary_structure(2, 1)
+            expected, n = ndimage.label(mask, structure=structure)
+            labels = np.empty(mask.shape, np.int32)
+            assert label_blobs_into(mask, eight, 1, labels) == n
+            np.testing.assert_array_equal(labels, expected)
+            # a minimum area drops the small components and renumbers the rest in the same order
+            areas = np.bincount(expected.ravel(), minlength=n + 1)
+            keep = np.flatnonzero(areas[1:] >= 4) + 1
+            lut = np.zeros(n + 1, np.int32)
+            lut[keep] = np.arange(1, len(keep) + 1)
+            assert label_blobs_into(mask, eight, 4, labels) == len(keep)
+            np.testing.assert_array_equal(labels, lut[expected])
+
+
+def test_plane_and_edge_pixels_match_their_numpy_definitions():
+    from pickscan_tasks.kernels import plane_and_edges_into
+
+    rng = np.random.default_rng(5)
+    points = rng.normal(0.0, 0.02, (17, 13, 3)).astype(np.float32)
+    points[rng.random((17, 13)) < 0.1] = np.nan
+    plane = np.array([0.0, 1.0, 0.0, -0.001])
+    table, edges = np.empty((17, 13), bool), np.empty((17, 13), bool)
+    plane_and_edges_into(points, plane, 0.01, 0.03, table, edges)
+    with np.errstate(invalid="ignore"):
+        np.testing.assert_array_equal(table, np.abs(points[..., 1] - np.float32(0.001)) < np.float32(0.01))
+        gap2 = lambda a, b: ((a - b) ** 2).sum(axis=-1)  # noqa: E731
+        limit = np.float32(0.03 * 0.03)
+        expected = np.zeros((17, 13), bool)
+        gx, gy = gap2(points[:, 1:], points[:, :-1]) > limit, gap2(points[1:], points[:-1]) > limit
+    expected[:, 1:] |= gx
+    expected[:, :-1] |= gx
+    expected[1:] |= gy
+    expected[:-1] |= gy
+    np.testing.assert_array_equal(edges, expected)
+    plane_and_edges_into(points, plane, 0.0, 0.03, table, edges)
+    assert not table.any()  # no tolerance, no table
+
+
+def test_grow_kernel_matches_a_synchronous_dilation_reference():
+    from pickscan_tasks.kernels import grow_blob_inplace
+
+    rng = np.random.default_rng(11)
+    h, w = 15, 19
+    for trial in range(20):
+        z = np.where(rng.random((h, w)) < 0.15, np.nan, 1.0 + 0.004 * rng.integers(0, 3, (h, w))).astype(np.float32)
+        points = np.stack([np.zeros_like(z), np.zeros_like(z), z], axis=-1)
+        allowed = rng.random((h, w)) < 0.8
+        blob = np.zeros((h, w), bool)
+        blob[rng.integers(0, h), rng.integers(0, w)] = True
+        # reference: each step adds allowed 8-neighbours of the previous mask that are depth-less, or whose
+        # neighbour in the mask has a point within 5 mm
+        expected = blob.copy()
+        for _ in range(3):
+            add = np.zeros_like(expected)
+            for v, u in zip(*np.nonzero(allowed & ~expected)):
+                for dv in (-1, 0, 1):
+                    for du in (-1, 0, 1):
+                        qv, qu = v + dv, u + du
+                        if (dv or du) and 0 <= qv < h and 0 <= qu < w and expected[qv, qu]:
+                            if np.isnan(z[v, u]) or (not np.isnan(z[qv, qu]) and abs(z[v, u] - z[qv, qu]) <= 0.005):
+                                add[v, u] = True
+            expected |= add
+        grown = blob.copy()
+        grow_blob_inplace(grown, allowed, points, 3, 0.005)
+        np.testing.assert_array_equal(grown, expected)
