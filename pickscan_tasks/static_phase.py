@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -61,27 +62,49 @@ def find_static_end(
     Ks = K.copy()
     Ks[:2] /= subsample  # pixel u of the subsampled image is pixel subsample*u of the full one
     accumulator = VoxelAccumulator(BOOTSTRAP_VOXEL_M)
-    grid: DistanceGrid | None = None
-    run = 0
-    for start in range(0, num_frames, window):
-        stop = min(start + window, num_frames)
-        depth = read_depth(start, stop)[:, ::subsample, ::subsample]
-        if grid is not None:
-            for i in range(stop - start):
-                f = start + i
-                pts = world_points(depth[i], Ks, poses[f], moving.depth_trunc_m)
-                arm = border_connected(occluders(pts, poses[f][:3, 3], grid, moving.rho_m))
-                if arm.mean() > params.arm_area_fraction:
-                    run += 1
-                    if run >= params.min_consecutive:
-                        return f - params.min_consecutive + 1
-                else:
-                    run = 0
-        for i in range(0, stop - start, cloud.frame_stride(fps)):
-            accumulator.add_frame(world_points(depth[i], Ks, poses[start + i], cloud.depth_trunc_m))
+    starts = list(range(0, num_frames, window))
+
+    def read(k: int) -> np.ndarray:
+        start = starts[k]
+        return np.ascontiguousarray(read_depth(start, min(start + window, num_frames))[:, ::subsample, ::subsample])
+
+    def grow_scene(k: int, depth: np.ndarray) -> DistanceGrid | None:
+        """The bootstrap grid of every window up to and including window k (the accumulator grows in order)."""
+        for i in range(0, len(depth), cloud.frame_stride(fps)):
+            accumulator.add_frame(world_points(depth[i], Ks, poses[starts[k] + i], cloud.depth_trunc_m))
         points = accumulator.cloud(min_views=1)
-        if len(points):
-            grid = DistanceGrid.build(points, BOOTSTRAP_VOXEL_M, cloud.grid_margin_m, cloud.max_grid_cells // 8)
+        return DistanceGrid.build(points, BOOTSTRAP_VOXEL_M, cloud.grid_margin_m, cloud.max_grid_cells // 8) if len(points) else None
+
+    # Window k is tested against the scene of windows < k while a helper thread reads window k+1 and grows the
+    # scene by window k: the same computation in the same order, with the reads and the grid builds (half of
+    # the step's time, paper-3 s0) off the testing thread. One helper, so the accumulator has one writer.
+    helper = ThreadPoolExecutor(1, thread_name_prefix="static-scene")
+    try:
+        next_depth = helper.submit(read, 0)
+        grid: DistanceGrid | None = None
+        run = 0
+        for k, start in enumerate(starts):
+            depth = next_depth.result()
+            next_grid = helper.submit(grow_scene, k, depth)
+            if k + 1 < len(starts):
+                next_depth = helper.submit(read, k + 1)
+            if grid is not None:
+                for i in range(len(depth)):
+                    f = start + i
+                    pts = world_points(depth[i], Ks, poses[f], moving.depth_trunc_m)
+                    arm = border_connected(occluders(pts, poses[f][:3, 3], grid, moving.rho_m))
+                    if arm.mean() > params.arm_area_fraction:
+                        run += 1
+                        if run >= params.min_consecutive:
+                            return f - params.min_consecutive + 1
+                    else:
+                        run = 0
+            grown = next_grid.result()
+            if grown is not None:
+                grid = grown
+    finally:
+        # found: the scene grown by the last window is not needed, and its build may finish on its own
+        helper.shutdown(wait=False, cancel_futures=True)
     return num_frames
 
 
