@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 from pickscan_tasks.common import STEP_CACHE_POLICY, FramesPrefetched, StoreRef, for_each_chunk, writing_step
 from pickscan_tasks.config import ArmParams
 from pickscan_tasks.initial_cloud import load_grid, world_points
-from pickscan_tasks.kernels import colour_bins_into
+from pickscan_tasks.kernels import arm_seed_into, colour_bins_into, plane_pixels_into
 from pickscan_tasks.moving import occluders
 from pickscan_tasks.progress import frame_progress
 from storage.errors import ScanInputError
@@ -61,10 +61,14 @@ def colour_bins(rgb: np.ndarray, bins: int) -> np.ndarray:
     shape = rgb.shape[:-1]
     out = np.empty(int(np.prod(shape)), np.int32)
     if out.size:
-        # One long row: OpenCV converts row by row, and an (N,1,3) column of one-pixel rows took 30x longer.
-        ycc = cv2.cvtColor(np.ascontiguousarray(rgb, np.uint8).reshape(1, -1, 3), cv2.COLOR_RGB2YCrCb)
-        colour_bins_into(ycc.reshape(-1, 3), LUMA_BINS, bins, out)
+        colour_bins_into(ycrcb_pixels(rgb), LUMA_BINS, bins, out)
     return out.reshape(shape)
+
+
+def ycrcb_pixels(rgb: np.ndarray) -> np.ndarray:
+    """(..., 3) uint8 RGB (at least one pixel) -> (N, 3) uint8 Y, Cr, Cb of its pixels in order."""
+    # One long row: OpenCV converts row by row, and an (N,1,3) column of one-pixel rows took 30x longer.
+    return cv2.cvtColor(np.ascontiguousarray(rgb, np.uint8).reshape(1, -1, 3), cv2.COLOR_RGB2YCrCb).reshape(-1, 3)
 
 
 @dataclass(frozen=True)
@@ -154,8 +158,10 @@ class TablePlane:
         # is a column term plus a row term
         columns = ((np.arange(w) - K[0, 2]) / K[0, 0] * n[0]).astype(np.float32)
         rows = ((np.arange(h) - K[1, 2]) / K[1, 1] * n[1] + n[2]).astype(np.float32)
-        with np.errstate(invalid="ignore"):
-            return np.abs(depth * (rows[:, None] + columns[None, :]) + np.float32(self.plane[:3] @ pose[:3, 3] + self.plane[3])) < self.tolerance_m
+        out = np.empty((h, w), bool)
+        offset = np.float32(self.plane[:3] @ pose[:3, 3] + self.plane[3])
+        plane_pixels_into(np.ascontiguousarray(depth, np.float32), rows, columns, offset, np.float32(self.tolerance_m), out)
+        return out
 
 
 @dataclass(frozen=True)
@@ -188,13 +194,15 @@ def appearance_arm_mask(rgb: np.ndarray, distance: np.ndarray, model: ColourMode
         (h,w) bool.
     """
     h, w = distance.shape
-    with np.errstate(invalid="ignore"):
-        off_scene = ~(distance < rho)  # moving, or no depth (dark sleeves drop out of LiDAR depth)
-    if table is not None:
-        # table the static phase did not see is off the scene too, and may be the hand's colour (a wooden table)
-        off_scene &= ~table
-    arm_colour = model.score(rgb) > params.log_odds
-    candidate = cv2.morphologyEx((arm_colour & off_scene).astype(np.uint8), cv2.MORPH_CLOSE, _CLOSE).astype(bool)
+    # Arm-coloured pixels off the scene: moving, or without depth (dark sleeves drop out of LiDAR depth), but
+    # not table the static phase did not see, which is off the scene too and may be the hand's colour (a
+    # wooden table). The distance is compared in float32 with rho rounded to float16, as numpy compares a
+    # float16 image with a Python float.
+    rho_compared = np.float32(np.float16(rho)) if np.asarray(distance).dtype == np.float16 else np.float32(rho)
+    distance = np.ascontiguousarray(distance, np.float32)
+    seed = np.empty((h, w), bool)
+    arm_seed_into(ycrcb_pixels(rgb), model.log_odds, LUMA_BINS, model.bins, np.float32(params.log_odds), distance, rho_compared, np.zeros((0, 0), bool) if table is None else np.ascontiguousarray(table), seed)
+    candidate = cv2.morphologyEx(seed.view(np.uint8), cv2.MORPH_CLOSE, _CLOSE).astype(bool)
     if table is not None:
         candidate &= ~table
     # Group fragments a few pixels apart (shading and depth holes split thin forearms) before the area test; the
@@ -216,7 +224,7 @@ def appearance_arm_mask(rgb: np.ndarray, distance: np.ndarray, model: ColourMode
     arm = candidate & keep[labels]
     # A depth-less colour blob alone is not an arm: require real moving pixels in it.
     with np.errstate(invalid="ignore"):
-        if not (arm & (distance >= rho)).any():
+        if not (arm & (distance >= rho_compared)).any():
             return np.zeros((h, w), bool)
     return arm
 

@@ -319,3 +319,44 @@ def label_blobs_into(mask: np.ndarray, eight: bool, min_area: int, labels: np.nd
                     final[r] = 0
             labels[v, u] = final[r]
     return count
+
+
+@numba.njit(cache=True, nogil=True)
+def arm_seed_into(ycc: np.ndarray, log_odds: np.ndarray, luma_levels: int, chroma_levels: int, threshold: np.float32, distance: np.ndarray, rho: np.float32, table: np.ndarray, out: np.ndarray) -> None:
+    """The arm's seed pixels of one frame: arm-coloured, off the known scene and not the table.
+
+    A pixel is arm-coloured when the log-odds of its colour bin (:func:`colour_bins_into`) exceed
+    ``threshold``, and off the scene unless its distance to the initial cloud is below ``rho`` (no depth is
+    off the scene). Comparisons are float32 against float32 thresholds, as numpy makes them.
+
+    Args:
+        ycc: (h*w,3) uint8 YCrCb pixels in raster order.
+        log_odds: (L*C*C,) float32 per colour bin.
+        distance: (h,w) float32 metres, NaN without depth.
+        table: (h,w) bool table pixels, or (0,0) for no table.
+        out: (h,w) bool, filled.
+    """
+    h, w = distance.shape
+    has_table = table.shape[0] > 0
+    for v in range(h):
+        for u in range(w):
+            n = v * w + u
+            y = np.int32(ycc[n, 0]) * luma_levels // 256
+            cr = np.int32(ycc[n, 1]) * chroma_levels // 256
+            cb = np.int32(ycc[n, 2]) * chroma_levels // 256
+            on_scene = distance[v, u] < rho  # NaN compares false: off the scene
+            out[v, u] = log_odds[(y * chroma_levels + cr) * chroma_levels + cb] > threshold and not on_scene and not (has_table and table[v, u])
+
+
+@numba.njit(cache=True, nogil=True)
+def plane_pixels_into(depth: np.ndarray, rows: np.ndarray, columns: np.ndarray, offset: np.float32, tolerance: np.float32, out: np.ndarray) -> None:
+    """``out[v,u] = |depth[v,u] * (rows[v] + columns[u]) + offset| < tolerance`` in float32 (NaN depth: False):
+    a plane's pixels from the depth alone (see :meth:`pickscan_tasks.arm.TablePlane.pixels`).
+
+    Args:
+        depth: (h,w) float32 metres; rows: (h,) float32; columns: (w,) float32; out: (h,w) bool, filled.
+    """
+    h, w = depth.shape
+    for v in range(h):
+        for u in range(w):
+            out[v, u] = abs(depth[v, u] * (rows[v] + columns[u]) + offset) < tolerance

@@ -142,3 +142,25 @@ def test_grow_kernel_matches_a_synchronous_dilation_reference():
         grown = blob.copy()
         grow_blob_inplace(grown, allowed, points, 3, 0.005)
         np.testing.assert_array_equal(grown, expected)
+
+
+def test_arm_seed_is_arm_colour_off_scene_and_off_table():
+    from pickscan_tasks.kernels import arm_seed_into, colour_bins_into
+
+    rng = np.random.default_rng(2)
+    h, w, L, C = 9, 7, 8, 16
+    ycc = rng.integers(0, 256, (h * w, 3), dtype=np.uint8)
+    log_odds = rng.normal(0.0, 2.0, L * C * C).astype(np.float32)
+    distance = rng.uniform(0.0, 0.05, (h, w)).astype(np.float32)
+    distance[0, :3] = np.nan  # no depth: off the scene
+    table = rng.random((h, w)) < 0.3
+    bins = np.empty(h * w, np.int32)
+    colour_bins_into(ycc, L, C, bins)
+    coloured = (log_odds[bins] > np.float32(1.0)).reshape(h, w)
+    off_scene = ~(distance < np.float32(0.02))
+    out = np.empty((h, w), bool)
+    arm_seed_into(ycc, log_odds, L, C, np.float32(1.0), distance, np.float32(0.02), table, out)
+    np.testing.assert_array_equal(out, coloured & off_scene & ~table)
+    arm_seed_into(ycc, log_odds, L, C, np.float32(1.0), distance, np.float32(0.02), np.zeros((0, 0), bool), out)
+    np.testing.assert_array_equal(out, coloured & off_scene)
+    assert out[0, :3].tolist() == coloured[0, :3].tolist()  # depth-less pixels go by colour alone
