@@ -8,6 +8,7 @@ transform beyond), built once and interpolated trilinearly per query.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import edt
@@ -71,19 +72,24 @@ class VoxelAccumulator:
         if len(self._pending) >= self.batch_frames:
             self._merge()
 
+    def _frame_voxels(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One frame's (K,) voxel keys and (K,5) statistics."""
+        uk, inv = np.unique(voxel_keys(pts, self.voxel), return_inverse=True)
+        frame_stats = np.empty((len(uk), 5))
+        for d in range(3):
+            frame_stats[:, d] = np.bincount(inv, weights=pts[:, d], minlength=len(uk))
+        frame_stats[:, 3] = np.bincount(inv, minlength=len(uk))
+        frame_stats[:, 4] = 1.0  # a frame counts once per voxel it sees
+        return uk, frame_stats
+
     def _merge(self) -> None:
-        keys, stats = [self._keys], [self._stats]
-        for pts in self._pending:
-            if len(pts) == 0:
-                continue
-            uk, inv = np.unique(voxel_keys(pts, self.voxel), return_inverse=True)
-            frame_stats = np.empty((len(uk), 5))
-            for d in range(3):
-                frame_stats[:, d] = np.bincount(inv, weights=pts[:, d], minlength=len(uk))
-            frame_stats[:, 3] = np.bincount(inv, minlength=len(uk))
-            frame_stats[:, 4] = 1.0  # a frame counts once per voxel it sees
-            keys.append(uk)
-            stats.append(frame_stats)
+        # the frames' voxels on a thread per core (sorting a frame's keys holds no lock: fusing paper-1 s0's
+        # static phase took 1.0 s of sorting), gathered in frame order
+        frames = [pts for pts in self._pending if len(pts)]
+        with ThreadPoolExecutor(default_workers(), thread_name_prefix="voxels") as pool:
+            per_frame = list(pool.map(self._frame_voxels, frames))
+        keys = [self._keys, *(k for k, _ in per_frame)]
+        stats = [self._stats, *(st for _, st in per_frame)]
         self._pending = []
         all_keys = np.concatenate(keys)
         all_stats = np.concatenate(stats)
