@@ -21,7 +21,7 @@ import zarr
 from prefect import task
 from scipy.spatial import cKDTree
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, FramesPrefetched, StoreRef, for_each_chunk, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, FramesPrefetched, StoreRef, float16_threshold, for_each_chunk, to_float32, writing_step
 from pickscan_tasks.config import ArmParams
 from pickscan_tasks.initial_cloud import load_grid, world_points
 from pickscan_tasks.kernels import arm_seed_into, colour_bins_into, plane_pixels_into
@@ -196,10 +196,10 @@ def appearance_arm_mask(rgb: np.ndarray, distance: np.ndarray, model: ColourMode
     h, w = distance.shape
     # Arm-coloured pixels off the scene: moving, or without depth (dark sleeves drop out of LiDAR depth), but
     # not table the static phase did not see, which is off the scene too and may be the hand's colour (a
-    # wooden table). The distance is compared in float32 with rho rounded to float16, as numpy compares a
-    # float16 image with a Python float.
-    rho_compared = np.float32(np.float16(rho)) if np.asarray(distance).dtype == np.float16 else np.float32(rho)
-    distance = np.ascontiguousarray(distance, np.float32)
+    # wooden table). A float16 distance is compared in float32 with rho rounded to float16, as numpy compares
+    # a float16 image with a Python float.
+    rho_compared = float16_threshold(rho) if np.asarray(distance).dtype == np.float16 else np.float32(rho)
+    distance = to_float32(distance)
     seed = np.empty((h, w), bool)
     arm_seed_into(ycrcb_pixels(rgb), model.log_odds, LUMA_BINS, model.bins, np.float32(params.log_odds), distance, rho_compared, np.zeros((0, 0), bool) if table is None else np.ascontiguousarray(table), seed)
     candidate = cv2.morphologyEx(seed.view(np.uint8), cv2.MORPH_CLOSE, _CLOSE).astype(bool)

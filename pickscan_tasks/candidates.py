@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 
 from prefect import task
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, map_chunks_in_processes, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, float16_threshold, map_chunks_in_processes, to_float32, writing_step
 from pickscan_tasks.config import CandidateParams, MovingParams
 from pickscan_tasks.initial_cloud import world_points
 from pickscan_tasks.kernels import blob_boxes_into, edge_neighbours_into, grow_blob_inplace, label_blobs_into, plane_and_edges_into
@@ -348,6 +348,8 @@ def candidates_chunk(store_path: str, a: int, b: int, params: CandidateParams, m
     plane = store.root["initial_cloud"].attrs.get("table_plane")
     table = None if plane is None else np.asarray(plane)
     dist_chunk, arm_chunk, depth_chunk = (np.asarray(x[a:b]) for x in (store.root["moving"]["distance"], store.root["arm"]["mask"], store.input["depth"]))
+    # float16 distances compared in float32 with rho rounded to float16: what numpy's float16 comparison gives
+    dist_chunk, rho = to_float32(dist_chunk), float16_threshold(moving.rho_m)
     out = np.zeros(dist_chunk.shape, bool)
     d_object, d_static = np.full(b - a, np.nan), np.full(b - a, np.nan)
     for i in range(b - a):
@@ -355,7 +357,7 @@ def candidates_chunk(store_path: str, a: int, b: int, params: CandidateParams, m
             continue  # no hand, no interaction: the reference's "largest blob" fallback only adds noise
         points = world_points(depth_chunk[i], store.K, poses[i], moving.depth_trunc_m)
         with np.errstate(invalid="ignore"):
-            is_moving = dist_chunk[i] >= moving.rho_m
+            is_moving = dist_chunk[i] >= rho
         out[i], d_object[i] = candidate_mask(is_moving, arm_chunk[i], points, params, table)
         d_static[i] = fingertip_static_distance(dist_chunk[i], fingertip_mask(arm_chunk[i], params.fingertip_band))
     store.root["candidates"]["mask"][a:b] = out

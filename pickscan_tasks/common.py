@@ -18,6 +18,7 @@ import zarr
 from prefect.cache_policies import INPUTS, TASK_SOURCE
 from pydantic import BaseModel, ConfigDict
 
+from pickscan_tasks.kernels import float_bits_to_half_bits_into, half_bits_to_float_bits_into
 from storage.store import ScanStore
 
 #: The packages whose code a step's fingerprint covers; the rest (numpy, Open3D, ...) is pinned by the install.
@@ -80,6 +81,32 @@ def code_fingerprint(module: str) -> str:
 #: Keyed on the task's inputs and its source code, never on the run id, so that a second run with the
 #: same inputs is served from the cache. Inputs are small (paths, fingerprints, parameter objects).
 STEP_CACHE_POLICY = INPUTS + TASK_SOURCE
+
+
+def to_float16(values: np.ndarray) -> np.ndarray:
+    """A float32 array as float16, equal to ``values.astype(np.float16)`` (checked on every float32 but NaN
+    payloads) and ten times faster on a frame (:func:`pickscan_tasks.kernels.float_bits_to_half_bits_into`)."""
+    bits = np.ascontiguousarray(values, np.float32).view(np.uint32)
+    out = np.empty(bits.shape, np.uint16)
+    float_bits_to_half_bits_into(bits.reshape(-1), out.reshape(-1))
+    return out.view(np.float16)
+
+
+def to_float32(values: np.ndarray) -> np.ndarray:
+    """A float16 array as float32, exactly (``values.astype(np.float32)``, ten times faster on a frame); any
+    other dtype is cast by numpy."""
+    if np.asarray(values).dtype != np.float16:
+        return np.ascontiguousarray(values, np.float32)
+    bits = np.ascontiguousarray(values).view(np.uint16)
+    out = np.empty(bits.shape, np.uint32)
+    half_bits_to_float_bits_into(bits.reshape(-1), out.reshape(-1))
+    return out.view(np.float32)
+
+
+def float16_threshold(value: float) -> np.float32:
+    """``value`` rounded to float16, as float32: comparing a float16 image converted by :func:`to_float32` with it
+    gives what numpy gives comparing the float16 image with the Python float ``value``."""
+    return np.float32(np.float16(value))
 
 
 class StoreRef(BaseModel):

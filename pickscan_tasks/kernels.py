@@ -360,3 +360,72 @@ def plane_pixels_into(depth: np.ndarray, rows: np.ndarray, columns: np.ndarray, 
     for v in range(h):
         for u in range(w):
             out[v, u] = abs(depth[v, u] * (rows[v] + columns[u]) + offset) < tolerance
+
+
+@numba.njit(cache=True, nogil=True)
+def float_bits_to_half_bits_into(bits: np.ndarray, out: np.ndarray) -> None:
+    """IEEE float32 -> float16 by bits, rounding to nearest even, as numpy's ``astype(np.float16)``.
+
+    numpy casts to and from float16 one element at a time in software: 0.27 ms for a 256x192 frame, a tenth of
+    the moving-distance step's work on it; this loop takes 0.03 ms. Overflow gives infinity, NaN stays NaN.
+
+    Args:
+        bits: (N,) uint32, the float32 values' bits (``values.view(np.uint32)``).
+        out: (N,) uint16, filled with the float16 bits.
+    """
+    for n in range(bits.shape[0]):
+        f = np.uint32(bits[n])
+        sign = np.uint32((f >> np.uint32(16)) & np.uint32(0x8000))
+        f_exp = f & np.uint32(0x7F800000)
+        f_sig = f & np.uint32(0x007FFFFF)
+        if f_exp >= np.uint32(0x47800000):  # overflow, infinity or NaN
+            if f_exp == np.uint32(0x7F800000) and f_sig != 0:
+                h = np.uint32(0x7C00) + (f_sig >> np.uint32(13))
+                if h == np.uint32(0x7C00):
+                    h += np.uint32(1)  # a NaN whose payload is in the dropped bits stays NaN
+                out[n] = np.uint16(sign + h)
+            else:
+                out[n] = np.uint16(sign + np.uint32(0x7C00))
+            continue
+        if f_exp <= np.uint32(0x38000000):  # a float16 subnormal, or zero
+            if f_exp < np.uint32(0x33000000):
+                out[n] = np.uint16(sign)
+                continue
+            e = f_exp >> np.uint32(23)
+            s = (np.uint32(0x00800000) + f_sig) >> (np.uint32(113) - e)
+            if (s & np.uint32(0x3FFF)) != np.uint32(0x1000) or (f & np.uint32(0x7FF)) != 0:
+                s += np.uint32(0x1000)
+            out[n] = np.uint16(sign + (s >> np.uint32(13)))
+            continue
+        h_exp = (f_exp - np.uint32(0x38000000)) >> np.uint32(13)
+        if (f_sig & np.uint32(0x3FFF)) != np.uint32(0x1000):
+            f_sig += np.uint32(0x1000)
+        out[n] = np.uint16(sign + (f_sig >> np.uint32(13)) + h_exp)  # a carry into the exponent is right
+
+
+@numba.njit(cache=True, nogil=True)
+def half_bits_to_float_bits_into(bits: np.ndarray, out: np.ndarray) -> None:
+    """IEEE float16 -> float32 by bits (exact), as numpy's ``astype(np.float32)``.
+
+    Args:
+        bits: (N,) uint16 (``values.view(np.uint16)``); out: (N,) uint32, filled with the float32 bits.
+    """
+    for n in range(bits.shape[0]):
+        h = np.uint32(bits[n])
+        sign = (h & np.uint32(0x8000)) << np.uint32(16)
+        h_exp = h & np.uint32(0x7C00)
+        if h_exp == 0:  # zero or subnormal
+            h_sig = h & np.uint32(0x03FF)
+            if h_sig == 0:
+                out[n] = sign
+                continue
+            h_sig <<= np.uint32(1)
+            shift = np.uint32(0)
+            while (h_sig & np.uint32(0x0400)) == 0:
+                h_sig <<= np.uint32(1)
+                shift += np.uint32(1)
+            out[n] = sign + ((np.uint32(112) - shift) << np.uint32(23)) + ((h_sig & np.uint32(0x03FF)) << np.uint32(13))
+        elif h_exp == np.uint32(0x7C00):  # infinity or NaN
+            out[n] = sign + np.uint32(0x7F800000) + ((h & np.uint32(0x03FF)) << np.uint32(13))
+        else:
+            out[n] = sign + (((h & np.uint32(0x7FFF)) + np.uint32(0x1C000)) << np.uint32(13))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from prefect import task
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, for_each_chunk, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, for_each_chunk, to_float16, writing_step
 from pickscan_tasks.config import MovingParams
 from pickscan_tasks.initial_cloud import DistanceGrid, load_grid, world_points
 from pickscan_tasks.progress import frame_progress
@@ -26,7 +26,7 @@ def moving_distance(depth: np.ndarray, poses: np.ndarray, K: np.ndarray, grid: D
     """
     out = np.empty(depth.shape, np.float16)
     for i in range(len(depth)):
-        out[i] = grid.distance(world_points(depth[i], K, poses[i], depth_trunc))
+        out[i] = to_float16(grid.distance(world_points(depth[i], K, poses[i], depth_trunc)))
     return out
 
 

@@ -120,3 +120,28 @@ def test_run_in_worker_process_returns_from_another_process_and_raises_its_error
     assert (a, b, path) == (5, 10, "x") and (pid != os.getpid()) == (default_workers() > 1)
     with pytest.raises(ValueError, match="frames 4-8 refused"):
         common.run_in_worker_process(_chunk_report, "x", 4, 8, -1)
+
+
+def test_float16_conversions_equal_numpys():
+    import warnings
+
+    import numpy as np
+
+    every_half = np.arange(1 << 16, dtype=np.uint32).astype(np.uint16).view(np.float16)
+    np.testing.assert_array_equal(common.to_float32(every_half).view(np.uint32), every_half.astype(np.float32).view(np.uint32))
+    rng = np.random.default_rng(0)
+    bits = rng.integers(0, 1 << 32, 2_000_000, dtype=np.uint64).astype(np.uint32)
+    edges = np.array([0.0, -0.0, 1.0, 65504.0, 65519.99, 65520.0, 6e-8, 2.98e-8, 2.99e-8, 6.1e-5, np.inf, -np.inf, np.nan], np.float32)
+    values = np.concatenate([bits.view(np.float32), edges])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # numpy warns on the overflowing casts
+        expected = values.astype(np.float16)
+    got = common.to_float16(values)
+    finite = ~np.isnan(expected)
+    np.testing.assert_array_equal(got.view(np.uint16)[finite], expected.view(np.uint16)[finite])
+    assert np.isnan(got[~finite]).all() and got.view(np.uint16)[-1] == expected.view(np.uint16)[-1]  # numpy's NaN bits
+    assert common.to_float16(np.zeros((2, 3), np.float32)).shape == (2, 3)
+    # a float16 image compared after conversion with the float16-rounded threshold: numpy's float16 comparison
+    image = every_half[np.isfinite(every_half)]
+    for rho in (0.02, 0.015, 1e-3):
+        np.testing.assert_array_equal(common.to_float32(image) >= common.float16_threshold(rho), image >= rho)
