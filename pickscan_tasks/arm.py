@@ -94,18 +94,6 @@ class ColourModel:
         log_odds = np.log(arm / max(arm.sum(), 1) + HISTOGRAM_PRIOR) - np.log(scene / max(scene.sum(), 1) + HISTOGRAM_PRIOR)
         return cls(log_odds=log_odds.astype(np.float32), bins=bins)
 
-    def with_later_colours(self, arm_rgb: np.ndarray, later_rgb: np.ndarray, scene_rgb: np.ndarray) -> ColourModel:
-        """This model (learned from ``arm_rgb`` against ``scene_rgb``, (N,3) uint8 each) and one learned from
-        ``arm_rgb`` and the later arm colours ``later_rgb`` together, a colour being the arm's when either
-        says so.
-
-        The arm is the hand or the sleeve: the later samples alone dilute the first seconds' colours (paper-3
-        s1: learning its sleeve pushed a skin colour below the threshold, arm IoU 0.829 -> 0.836, where the
-        sleeve with the first model's colours kept gave 0.901).
-        """
-        both = ColourModel.learn(np.concatenate([arm_rgb, later_rgb]), scene_rgb, self.bins)
-        return ColourModel(log_odds=np.maximum(self.log_odds, both.log_odds), bins=self.bins)
-
     def score(self, rgb: np.ndarray) -> np.ndarray:
         """(...,3) uint8 -> (...) float32 log-odds."""
         return self.log_odds[colour_bins(rgb, self.bins)]
@@ -389,11 +377,9 @@ def scene_and_arm_samples(
 
 
 #: A colour recurs in the later arm-like regions when it fills at least RECURRING_BIN_SHARE of the region in at
-#: least RECURRING_FRAME_SHARE of the later frames that have one. 0.4: paper-3 s1's blue sleeve is in 19 of its
-#: 44 (its three handled objects each in a third at most); 0.5 missed it, and no other scan of the benchmark
-#: learns a colour more at 0.4.
+#: least RECURRING_FRAME_SHARE of the later frames that have one.
 RECURRING_BIN_SHARE = 0.01
-RECURRING_FRAME_SHARE = 0.4
+RECURRING_FRAME_SHARE = 0.5
 
 
 def later_arm_colours(regions: list[np.ndarray], first: ColourModel, scene_rgb: np.ndarray) -> np.ndarray:
@@ -540,7 +526,7 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
     model = ColourModel.learn(arm_px, scene_px, params.color_bins)
     if later:
         regions = [rgb[f][arm_region(f, later_lag)[0]] for f in later]
-        model = model.with_later_colours(arm_px, later_arm_colours(regions, model, scene_px), scene_px)
+        model = ColourModel.learn(np.concatenate([arm_px, later_arm_colours(regions, model, scene_px)]), scene_px, params.color_bins)
     return AppearanceSegmenter(model, static_end, rho, params, None if table is None else StoreTable(table, store.input["depth"], poses, store.K))
 
 

@@ -44,21 +44,6 @@ def test_colour_model_log_odds_and_unseen_colours():
     assert s[2] == pytest.approx(0.0)  # seen in neither class: neutral, so "not arm" at a positive threshold
 
 
-def test_later_colours_add_the_sleeve_without_diluting_the_hand():
-    hand = np.tile(np.array(SKIN, np.uint8), (1000, 1))
-    # the scene: mostly wood, a few skin-coloured and blue pixels (a skin colour close to the threshold)
-    scene = np.concatenate([np.tile(np.array(WOOD, np.uint8), (2990, 1)), np.tile(np.array(SKIN, np.uint8), (5, 1)), np.tile(np.array(BLUE, np.uint8), (5, 1))])
-    first = ColourModel.learn(hand, scene, 32)
-    sleeve = np.tile(np.array(BLUE, np.uint8), (3000, 1))
-    model = first.with_later_colours(hand, sleeve, scene)
-    pooled = ColourModel.learn(np.concatenate([hand, sleeve]), scene, 32)
-    skin, blue = (int(colour_bins(np.array([c], np.uint8), 32)[0]) for c in (SKIN, BLUE))
-    assert model.log_odds[skin] == first.log_odds[skin]  # the hand's colour keeps its first log-odds ...
-    assert pooled.log_odds[skin] == pytest.approx(first.log_odds[skin] - np.log(4), abs=1e-3)  # ... pooled: a quarter of the samples
-    assert model.log_odds[blue] == pooled.log_odds[blue] > 2.0 > first.log_odds[blue]  # the sleeve is learned
-    np.testing.assert_array_equal(model.log_odds, np.maximum(first.log_odds, pooled.log_odds))
-
-
 def test_border_components_keep_near_border_regions_of_enough_area():
     m = np.zeros((50, 50), bool)
     m[40:50, 10:20] = True  # at the bottom edge, 100 px
