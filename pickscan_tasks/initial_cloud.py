@@ -8,7 +8,6 @@ transform beyond), built once and interpolated trilinearly per query.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import edt
@@ -18,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from pickscan_tasks.common import CAMERA_GROUP, STEP_CACHE_POLICY, FramesInOrder, StoreRef, camera_poses, writing_step
 from pickscan_tasks.config import InitialCloudParams
-from pickscan_tasks.kernels import back_project_into, trilinear_distance_into
+from pickscan_tasks.kernels import EMPTY_KEY, VOXEL_COLUMNS, VOXEL_KEY, VOXEL_SUM_X, VOXEL_VIEWS, back_project_into, rehash_voxels_into, trilinear_distance_into, voxel_frame_into
 from storage.capture import default_workers
 from storage.errors import ScanInputError
 from storage.store import ScanStore
@@ -55,53 +54,57 @@ def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
 class VoxelAccumulator:
     """Streaming voxel fusion: per voxel, the sum and number of its points and the number of frames that saw it.
 
-    Frames are buffered and merged a batch at a time, because a merge sorts the whole accumulator.
+    The voxels live in a hash table (:func:`pickscan_tasks.kernels.voxel_frame_into`) that a frame's points go
+    into in one pass; the sums are those of per-frame sorting and merging in frame order, to the bit, at a
+    sixth of the time (sorting took 2.1 s of clutter s0's 173 fused frames).
     """
 
-    def __init__(self, voxel: float, batch_frames: int = 32) -> None:
+    def __init__(self, voxel: float) -> None:
         self.voxel = float(voxel)
-        self.batch_frames = batch_frames
-        self._keys = np.zeros(0, np.int64)
-        self._stats = np.zeros((0, 5), np.float64)  # sum x, sum y, sum z, point count, frames that saw it
-        self._pending: list[np.ndarray] = []
+        self._frames = 0
+        self._used = 0
+        self._table = self._empty(1 << 16)
+
+    @staticmethod
+    def _empty(rows: int) -> np.ndarray:
+        table = np.zeros((rows, VOXEL_COLUMNS), np.int64)  # 0 is 0.0 in the statistics' float64 view too
+        table[:, VOXEL_KEY] = EMPTY_KEY
+        return table
+
+    def _reserve(self, more: int) -> None:
+        """Grow the table (doubling) until ``more`` new voxels keep its load at most one half."""
+        rows = len(self._table)
+        while 2 * (self._used + more) > rows:
+            rows *= 2
+        if rows > len(self._table):
+            table = self._empty(rows)
+            rehash_voxels_into(self._table, table)
+            self._table = table
 
     def add_frame(self, points: np.ndarray) -> None:
-        """Add one frame's points, (N,3) or (h,w,3) with NaN for pixels without a point."""
-        pts = np.asarray(points, np.float32).reshape(-1, 3)
-        self._pending.append(pts[np.isfinite(pts).all(axis=1)])
-        if len(self._pending) >= self.batch_frames:
-            self._merge()
+        """Add one frame's points, (N,3) or (h,w,3) with NaN for pixels without a point.
 
-    def _frame_voxels(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """One frame's (K,) voxel keys and (K,5) statistics."""
-        uk, inv = np.unique(voxel_keys(pts, self.voxel), return_inverse=True)
-        frame_stats = np.empty((len(uk), 5))
-        for d in range(3):
-            frame_stats[:, d] = np.bincount(inv, weights=pts[:, d], minlength=len(uk))
-        frame_stats[:, 3] = np.bincount(inv, minlength=len(uk))
-        frame_stats[:, 4] = 1.0  # a frame counts once per voxel it sees
-        return uk, frame_stats
-
-    def _merge(self) -> None:
-        # the frames' voxels on a thread per core (sorting a frame's keys holds no lock: fusing paper-1 s0's
-        # static phase took 1.0 s of sorting), gathered in frame order
-        frames = [pts for pts in self._pending if len(pts)]
-        with ThreadPoolExecutor(default_workers(), thread_name_prefix="voxels") as pool:
-            per_frame = list(pool.map(self._frame_voxels, frames))
-        keys = [self._keys, *(k for k, _ in per_frame)]
-        stats = [self._stats, *(st for _, st in per_frame)]
-        self._pending = []
-        all_keys = np.concatenate(keys)
-        all_stats = np.concatenate(stats)
-        uk, inv = np.unique(all_keys, return_inverse=True)
-        self._stats = np.stack([np.bincount(inv, weights=all_stats[:, c], minlength=len(uk)) for c in range(5)], axis=1)
-        self._keys = uk
+        Raises:
+            ValueError: a point lies too far from the origin for the voxel key range (the accumulator is then
+                unusable).
+        """
+        pts = np.ascontiguousarray(np.asarray(points, np.float32).reshape(-1, 3))
+        self._reserve(len(pts))
+        scratch = np.empty(len(pts), np.int64), np.empty((len(pts), 4), np.float64)
+        added = voxel_frame_into(pts, np.float32(self.voxel), _KEY_OFFSET, _KEY_BITS, self._frames, self._table, self._table.view(np.float64), *scratch)
+        if added < 0:
+            raise ValueError("points lie too far from the origin for the voxel key range")
+        self._used += added
+        self._frames += 1
 
     def cloud(self, min_views: int) -> np.ndarray:
-        """(M,3) float32 centroids of the voxels seen in at least ``min_views`` frames."""
-        self._merge()
-        keep = self._stats[:, 4] >= min_views
-        return (self._stats[keep, :3] / self._stats[keep, 3:4]).astype(np.float32)
+        """(M,3) float32 centroids of the voxels seen in at least ``min_views`` frames, in voxel key order."""
+        keys = self._table[:, VOXEL_KEY]
+        used = np.flatnonzero(keys != EMPTY_KEY)
+        used = used[np.argsort(keys[used])]
+        stats = self._table.view(np.float64)[used, VOXEL_SUM_X : VOXEL_VIEWS + 1]
+        keep = stats[:, 4] >= min_views
+        return (stats[keep, :3] / stats[keep, 3:4]).astype(np.float32)
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,10 @@ bounding boxes, growing the chosen blob back over its outline) are loops here to
 they made about twenty passes a frame; paper-1 s0's candidate masks are identical and the step took 19.4
 instead of 24 CPU-seconds.
 
+The static-phase voxel fusion (initial cloud, static end's bootstrap scene) puts each frame's points into a
+hash table of voxels in one pass instead of sorting them: the same sums to the bit, clutter s0's 173 fused
+frames in 0.5 instead of 1.4 s.
+
 The kernels release the GIL (``nogil``), so the steps' chunk threads run them in parallel, and are cached on
 disk after their first compilation (about 2 s).
 """
@@ -429,3 +433,107 @@ def half_bits_to_float_bits_into(bits: np.ndarray, out: np.ndarray) -> None:
             out[n] = sign + np.uint32(0x7F800000) + ((h & np.uint32(0x03FF)) << np.uint32(13))
         else:
             out[n] = sign + (((h & np.uint32(0x7FFF)) + np.uint32(0x1C000)) << np.uint32(13))
+
+
+#: Marks an empty slot of a voxel hash table (voxel keys are never negative).
+EMPTY_KEY = -1
+
+#: Columns of a voxel hash table's rows (int64; the statistics are float64 through ``table.view(np.float64)``):
+#: one row is one 64-byte cache line, so a point's voxel costs one memory access.
+VOXEL_KEY, VOXEL_LAST_FRAME, VOXEL_LOCAL, VOXEL_SUM_X, VOXEL_POINTS, VOXEL_VIEWS, VOXEL_COLUMNS = 0, 1, 2, 3, 6, 7, 8
+
+
+@numba.njit(cache=True, nogil=True)
+def _hash_shift(table: np.ndarray) -> np.uint64:
+    """64 minus log2 of the table's (power-of-two) number of rows: Fibonacci hashing keeps the product's top bits."""
+    bits = 0
+    while (1 << bits) < table.shape[0]:
+        bits += 1
+    return np.uint64(64 - bits)
+
+
+@numba.njit(cache=True, nogil=True)
+def _slot_of(key: np.int64, table: np.ndarray, shift: np.uint64) -> int:
+    """The row holding ``key`` in an open-addressing table (linear probing, power-of-two size, ``shift`` from
+    :func:`_hash_shift`), or the empty row where it belongs."""
+    mask = np.uint64(table.shape[0] - 1)
+    slot = ((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> shift) & mask
+    while table[slot, VOXEL_KEY] != key and table[slot, VOXEL_KEY] != EMPTY_KEY:
+        slot = (slot + np.uint64(1)) & mask
+    return np.int64(slot)
+
+
+@numba.njit(cache=True, nogil=True)
+def voxel_frame_into(points: np.ndarray, voxel: np.float32, key_offset: int, key_bits: int, frame: int, table: np.ndarray, values: np.ndarray, frame_slots: np.ndarray, frame_stats: np.ndarray) -> int:
+    """Fuse one frame's points into a voxel hash table, exactly as per-frame ``np.unique`` + ``np.bincount``
+    followed by a merge in frame order would: each voxel's frame sum is accumulated in the frame's point order
+    (float64), then added to the voxel's running sum; the voxel's view count grows by one per frame.
+
+    Keys are those of :func:`pickscan_tasks.initial_cloud.voxel_keys`: ``floor(p / voxel)`` in float32 plus
+    ``key_offset``, ``key_bits`` bits per axis, x highest.
+
+    Args:
+        points: (N,3) float32; rows with a NaN or infinite coordinate are skipped.
+        voxel: voxel size (float32, as numpy divides float32 points by it).
+        frame: this frame's number, distinct from every earlier one (rows start with last frame -1).
+        table: (C, VOXEL_COLUMNS) int64 rows (key ``EMPTY_KEY`` where free); C a power of two holding N more
+            keys at load <= 0.5 (N counts the finite rows only).
+        values: ``table.view(np.float64)``: the sums of x, y, z, the point count and the frames that saw it.
+        frame_slots: (N,) int64 scratch; frame_stats: (N,4) float64 scratch.
+
+    Returns:
+        The number of new voxels, or -1 when a point lies outside the key range (the frame is then partly
+        added: the table is no longer of any use).
+    """
+    n = points.shape[0]
+    limit = 1 << key_bits
+    shift = _hash_shift(table)
+    used = 0
+    added = 0
+    previous_key, slot = EMPTY_KEY, np.int64(0)
+    for i in range(n):
+        if not (np.isfinite(points[i, 0]) and np.isfinite(points[i, 1]) and np.isfinite(points[i, 2])):
+            continue
+        key = np.int64(0)
+        for d in range(3):
+            q = np.int64(np.floor(points[i, d] / voxel)) + key_offset
+            if q < 0 or q >= limit:
+                return -1
+            key = (key << key_bits) | q
+        if key != previous_key:  # neighbouring pixels often share a voxel: no lookup then
+            slot = np.int64(_slot_of(key, table, shift))
+            previous_key = key
+        if table[slot, VOXEL_KEY] == EMPTY_KEY:
+            table[slot, VOXEL_KEY] = key
+            table[slot, VOXEL_LAST_FRAME] = -1
+            added += 1
+        if table[slot, VOXEL_LAST_FRAME] != frame:
+            table[slot, VOXEL_LAST_FRAME] = frame
+            table[slot, VOXEL_LOCAL] = used
+            frame_slots[used] = slot
+            for c in range(4):
+                frame_stats[used, c] = 0.0
+            used += 1
+        j = table[slot, VOXEL_LOCAL]
+        for d in range(3):
+            frame_stats[j, d] += np.float64(points[i, d])
+        frame_stats[j, 3] += 1.0
+    for j in range(used):
+        slot = frame_slots[j]
+        for c in range(4):
+            values[slot, VOXEL_SUM_X + c] += frame_stats[j, c]
+        values[slot, VOXEL_VIEWS] += 1.0
+    return added
+
+
+@numba.njit(cache=True, nogil=True)
+def rehash_voxels_into(table: np.ndarray, new_table: np.ndarray) -> None:
+    """Move every voxel row of one hash table into a larger, empty one (every key ``EMPTY_KEY``)."""
+    shift = _hash_shift(new_table)
+    for s in range(table.shape[0]):
+        key = table[s, VOXEL_KEY]
+        if key == EMPTY_KEY:
+            continue
+        slot = _slot_of(key, new_table, shift)
+        for c in range(table.shape[1]):
+            new_table[slot, c] = table[s, c]

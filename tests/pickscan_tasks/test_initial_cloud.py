@@ -26,13 +26,52 @@ def test_voxel_keys_separate_neighbouring_voxels():
 
 
 def test_accumulator_counts_views_per_frame_and_averages_points():
-    acc = VoxelAccumulator(voxel=0.1, batch_frames=2)
+    acc = VoxelAccumulator(voxel=0.1)
     acc.add_frame(np.array([[0.01, 0.01, 0.01], [0.03, 0.01, 0.01], [0.5, 0.5, 0.5]]))  # two points, one voxel
     acc.add_frame(np.array([[0.05, 0.05, 0.05], [np.nan, 0, 0]]))
     acc.add_frame(np.array([[0.07, 0.01, 0.01]]))
     cloud2 = acc.cloud(min_views=2)
     np.testing.assert_allclose(cloud2, [[(0.01 + 0.03 + 0.05 + 0.07) / 4, 0.02, 0.02]], rtol=1e-6)
     assert len(acc.cloud(min_views=1)) == 2 and len(acc.cloud(min_views=4)) == 0
+
+
+def _sorted_fusion(frames: list[np.ndarray], voxel: float, min_views: int) -> np.ndarray:
+    """The reference fusion: each frame's voxels by sorting (np.unique) and summing (np.bincount) in point
+    order, the frames' sums added in frame order, centroids in key order."""
+    keys, sums = [], []
+    for pts in frames:
+        pts = pts[np.isfinite(pts).all(axis=1)]
+        uk, inv = np.unique(voxel_keys(pts, voxel), return_inverse=True)
+        frame = np.stack([np.bincount(inv, weights=pts[:, d], minlength=len(uk)) for d in range(3)] + [np.bincount(inv, minlength=len(uk)).astype(float), np.ones(len(uk))], axis=1)
+        keys.append(uk)
+        sums.append(frame)
+    uk, inv = np.unique(np.concatenate(keys), return_inverse=True)
+    stats = np.stack([np.bincount(inv, weights=np.concatenate(sums)[:, c], minlength=len(uk)) for c in range(5)], axis=1)
+    keep = stats[:, 4] >= min_views
+    return (stats[keep, :3] / stats[keep, 3:4]).astype(np.float32)
+
+
+def test_accumulator_equals_sorted_fusion_to_the_bit_through_table_growth():
+    rng = np.random.default_rng(3)
+    frames = []
+    for _ in range(12):  # 12 frames of a 1 m patch at 1 cm: ~10 000 voxels, the table grows from 65 536 rows twice
+        pts = rng.uniform([-0.5, 0.0, -0.5], [0.5, 0.02, 0.5], (20_000, 3)).astype(np.float32)
+        pts[rng.random(len(pts)) < 0.1, rng.integers(0, 3)] = np.nan
+        frames.append(pts)
+    frames.append(rng.uniform(-3, 3, (100_000, 3)).astype(np.float32))  # many new voxels at once
+    acc = VoxelAccumulator(voxel=0.01)
+    for pts in frames:
+        acc.add_frame(pts)
+    for min_views in (1, 2, 5):
+        got, want = acc.cloud(min_views), _sorted_fusion(frames, 0.01, min_views)
+        assert got.shape == want.shape and np.array_equal(got.view(np.uint32), want.view(np.uint32)), min_views
+    assert len(acc._table) > 1 << 16
+
+
+def test_accumulator_refuses_points_beyond_the_key_range():
+    acc = VoxelAccumulator(voxel=0.001)
+    with pytest.raises(ValueError, match="key range"):
+        acc.add_frame(np.array([[0.0, 0.0, 0.0], [2000.0, 0.0, 0.0]], np.float32))  # 2e6 voxels > 2^20
 
 
 def test_distance_grid_matches_kdtree_on_planes():
