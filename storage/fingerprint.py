@@ -7,14 +7,18 @@ from __future__ import annotations
 
 import hashlib
 import json
+import mmap
 from collections.abc import Iterable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+from storage.capture import default_workers
 
 _BLOCK = 4 * 2**20
 
 
-def _new():
-    return hashlib.blake2b(digest_size=16)
+def _new(data: bytes = b""):
+    return hashlib.blake2b(data, digest_size=16)
 
 
 def fingerprint_paths(paths: Iterable[Path]) -> str:
@@ -30,11 +34,24 @@ def fingerprint_paths(paths: Iterable[Path]) -> str:
         for file in files:
             rel = file.relative_to(root).as_posix() if root.is_dir() else file.name
             digest.update(rel.encode() + b"\0")
-            with open(file, "rb") as fh:
-                while block := fh.read(_BLOCK):
-                    digest.update(block)
+            digest.update(_file_digest(file))
             digest.update(b"\1")
     return digest.hexdigest()
+
+
+def _file_digest(file: Path) -> bytes:
+    """Hash of a file's bytes: of the hashes of its blocks of ``_BLOCK`` bytes, in order, hashed on a thread per
+    core (hashing releases the GIL; a 560 MB capture took 1.07 s on one core, and every run hashes its capture)."""
+    size = file.stat().st_size
+    digest = _new()
+    if size <= _BLOCK:
+        digest.update(_new(file.read_bytes()).digest())
+        return digest.digest()
+    with open(file, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as mapped:
+        with ThreadPoolExecutor(default_workers(), thread_name_prefix="fingerprint") as pool:
+            for block_digest in pool.map(lambda start: _new(mapped[start : start + _BLOCK]).digest(), range(0, size, _BLOCK)):
+                digest.update(block_digest)
+    return digest.digest()
 
 
 def fingerprint_record(record: object) -> str:
