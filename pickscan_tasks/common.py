@@ -35,8 +35,17 @@ def _module_file(name: str) -> Path | None:
     return None
 
 
-def _imported_modules(file: Path) -> set[str]:
+def _imported_modules(file: Path) -> frozenset[str]:
     """Own modules a source file imports anywhere in it (function-local imports included)."""
+    stat = file.stat()
+    return _imported_modules_of_version(file, stat.st_mtime_ns, stat.st_size)
+
+
+@functools.cache
+def _imported_modules_of_version(file: Path, mtime_ns: int, size: int) -> frozenset[str]:
+    """:func:`_imported_modules` of the file as it is at this modification time and size: every step's
+    fingerprint walks the modules it imports, parsing the shared ones again each time (0.75 s of a run's
+    start-up for the nine steps)."""
     import ast
 
     names: set[str] = set()
@@ -46,7 +55,7 @@ def _imported_modules(file: Path) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             names.add(node.module)
             names.update(f"{node.module}.{alias.name}" for alias in node.names)  # ``from package import module``
-    return {n for n in names if n.split(".")[0] in _OWN_PACKAGES}
+    return frozenset(n for n in names if n.split(".")[0] in _OWN_PACKAGES)
 
 
 def code_modules(module: str) -> dict[str, Path]:

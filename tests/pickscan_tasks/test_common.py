@@ -29,6 +29,7 @@ def own_packages(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     common.code_fingerprint.cache_clear()
     yield tmp_path
     common.code_fingerprint.cache_clear()
+    common._imported_modules_of_version.cache_clear()
 
 
 def test_code_modules_follow_own_imports_transitively_including_function_local_ones(own_packages: Path):
@@ -45,6 +46,12 @@ def test_an_edit_changes_the_fingerprint_of_the_modules_that_import_it_only(own_
     after = {m: common.code_fingerprint(f"pickscan_tasks.{m}") for m in ("step_a", "step_b", "evaluation")}
     assert after["step_a"] != before["step_a"] and after["evaluation"] != before["evaluation"]
     assert after["step_b"] == before["step_b"]
+
+
+def test_an_import_added_by_an_edit_is_followed(own_packages: Path):
+    assert "storage.io" not in common.code_modules("pickscan_tasks.step_b")
+    (own_packages / "pickscan_tasks/step_b.py").write_text("import numpy as np\nfrom storage import io\n")
+    assert "storage.io" in common.code_modules("pickscan_tasks.step_b")
 
 
 def test_editing_evaluation_code_leaves_a_step_fingerprint_alone(own_packages: Path):
