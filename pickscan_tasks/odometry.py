@@ -18,10 +18,11 @@ body rate ``w`` with ``R(t + dt) = R(t) exp([w] dt)``, and at rest the accelerom
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
-import open3d as o3d
 from prefect import task
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -30,11 +31,20 @@ from pickscan_tasks.config import OdometryParams
 from pickscan_tasks.poses import interpolate_corrections
 from storage.store import ScanStore
 
+if TYPE_CHECKING:
+    import open3d as o3d
+
 #: Factor on the constant-velocity prior after each step that took the prior (half-life of one step).
 PRIOR_VELOCITY_DECAY = 0.5
 
-_OD = o3d.t.pipelines.odometry
-_METHODS = {"hybrid": _OD.Method.Hybrid, "point_to_plane": _OD.Method.PointToPlane}
+
+@functools.cache
+def _open3d():
+    """Open3D, imported on first use: only captures without poses run odometry, and importing Open3D (with
+    the plotting libraries its ``visualization`` package loads) took 0.85 s of every command's start-up."""
+    import open3d
+
+    return open3d
 
 
 def sampled_frames(num_frames: int, fps: float, rate_hz: float) -> np.ndarray:
@@ -97,6 +107,7 @@ def rgbd_image(rgb: np.ndarray, depth: np.ndarray) -> o3d.t.geometry.RGBDImage:
     """(h,w,3) uint8 RGB and (h,w) float32 metres (NaN = none) -> Open3D tensor RGBD image (colour in [0,1], 0 = no depth)."""
     colour = np.ascontiguousarray(rgb, dtype="=f4") / np.float32(255)
     metres = np.nan_to_num(np.asarray(depth, dtype="=f4"), nan=0.0, posinf=0.0, neginf=0.0)
+    o3d = _open3d()
     return o3d.t.geometry.RGBDImage(o3d.t.geometry.Image(o3d.core.Tensor(colour)), o3d.t.geometry.Image(o3d.core.Tensor(metres)))
 
 
@@ -109,16 +120,19 @@ class RGBDAligner:
     """
 
     def __init__(self, K: np.ndarray, params: OdometryParams) -> None:
+        o3d = _open3d()
+        odometry = o3d.t.pipelines.odometry
+        self._odometry, self._tensor = odometry.rgbd_odometry_multi_scale, o3d.core.Tensor
         self.K = o3d.core.Tensor(np.asarray(K, dtype="=f8"))
-        self.criteria = [_OD.OdometryConvergenceCriteria(n) for n in params.iterations]
-        self.loss = _OD.OdometryLossParams(params.max_correspondence_m, params.huber_m)
-        self.method = _METHODS[params.method]
+        self.criteria = [odometry.OdometryConvergenceCriteria(n) for n in params.iterations]
+        self.loss = odometry.OdometryLossParams(params.max_correspondence_m, params.huber_m)
+        self.method = {"hybrid": odometry.Method.Hybrid, "point_to_plane": odometry.Method.PointToPlane}[params.method]
         self.depth_max = params.depth_max_m
 
     def align(self, source: o3d.t.geometry.RGBDImage, target: o3d.t.geometry.RGBDImage, init: np.ndarray) -> tuple[np.ndarray, float]:
         try:
-            result = _OD.rgbd_odometry_multi_scale(
-                source, target, self.K, o3d.core.Tensor(np.asarray(init, dtype="=f8")), 1.0, self.depth_max, self.criteria, self.method, self.loss
+            result = self._odometry(
+                source, target, self.K, self._tensor(np.asarray(init, dtype="=f8")), 1.0, self.depth_max, self.criteria, self.method, self.loss
             )
         except RuntimeError:  # Open3D raises on a singular system (no depth, a featureless view): a failed step
             return init, 0.0
