@@ -139,10 +139,11 @@ def run(
     """Process a capture: discover the handled objects and track them (every step a cached Prefect task)."""
     prestart()  # first: its start-up overlaps the imports below
     cfg = _load(config, set_)
-    from flows.process_scan import process_scan
+    from flows.process_scan import prime, process_scan
     from flows.reconstruct import check_runner_options
 
     _run_guarded(check_runner_options, runner, dask_address)  # before any work
+    prime(scan, cfg)  # while the temporary server starts
     result = _run_guarded(process_scan, scan, out, cfg, until, runner, dask_address)
     _print_discovery(out, result)
     if "objects" in result:

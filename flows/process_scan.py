@@ -16,8 +16,9 @@ from flows.ingest import ingest_flow
 from flows.reconstruct import check_runner_options, reconstruct_objects
 from pickscan_tasks.arm import arm_task
 from pickscan_tasks.candidates import candidates_chunk, candidates_task
-from pickscan_tasks.common import StoreRef, start_worker_server, step_fingerprint
+from pickscan_tasks.common import StoreRef, code_fingerprint, start_worker_server, step_fingerprint
 from pickscan_tasks.config import PickScanConfig, dump_config
+from pickscan_tasks.ingest import source_fingerprint
 from pickscan_tasks.initial_cloud import initial_cloud_task
 from pickscan_tasks.interactions import best_frames_task, interactions_task
 from pickscan_tasks.moving import moving_task
@@ -76,6 +77,19 @@ class _Steps:
             "cached": cached,
             "frames": store.num_frames,
         }
+
+
+def prime(scan: Path, config: PickScanConfig) -> None:
+    """Compute the memoized fingerprints a run needs first: the capture's (0.6 s for a 560 MB capture) and the
+    code of the steps (0.35 s). The command calls this while Prefect's temporary server starts up, when a
+    core is idle. Bad input is left to the flow, which reports it."""
+    for step_task in (camera_task, static_end_task, initial_cloud_task, refine_poses_task, moving_task, arm_task, candidates_task, interactions_task, best_frames_task, track_object_task):
+        code_fingerprint(step_task.fn.__module__)
+    try:
+        if detect_layout(scan) != "store":
+            source_fingerprint(scan, config.ingest)
+    except (ScanInputError, OSError):
+        pass
 
 
 def _input_ref(scan: Path, store_path: Path, config: PickScanConfig) -> StoreRef:

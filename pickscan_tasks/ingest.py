@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 from prefect import task
@@ -18,8 +19,20 @@ from storage.store import INPUT_GROUP, ScanStore, StoreError
 
 def source_fingerprint(scan: Path, params: IngestParams) -> str:
     """Fingerprint of the capture's bytes (and its IMU sidecar, if named) together with the ingest parameters."""
-    files = [Path(scan)] + ([Path(params.imu)] if params.imu else [])
-    return fingerprint_record({"source": fingerprint_paths(files), "params": params.model_dump(mode="json"), "code": code_fingerprint(__name__)})
+    paths = [Path(scan)] + ([Path(params.imu)] if params.imu else [])
+    if all(p.is_file() for p in paths):
+        source = _files_fingerprint(tuple((str(p.absolute()), p.stat().st_mtime_ns, p.stat().st_size) for p in paths))
+    else:  # a folder's own modification time does not follow its files' contents
+        source = fingerprint_paths(paths)
+    return fingerprint_record({"source": source, "params": params.model_dump(mode="json"), "code": code_fingerprint(__name__)})
+
+
+@functools.lru_cache(maxsize=8)
+def _files_fingerprint(versions: tuple[tuple[str, int, int], ...]) -> str:
+    """:func:`fingerprint_paths` of files given as (path, modification time in ns, size), memoized: the command
+    computes its capture's while Prefect's temporary server starts (:func:`flows.process_scan.prime`), and
+    the ingest flow then finds it (0.6 s for a 560 MB capture)."""
+    return fingerprint_paths([Path(path) for path, _, _ in versions])
 
 
 def current_store_ref(out: Path, fingerprint: str) -> StoreRef | None:
