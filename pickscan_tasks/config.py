@@ -478,10 +478,12 @@ class TrackingParams(Section):
     vanish_min_frames: int = Field(2, ge=1)
     """A point of the place before is the object's when this many sampled interaction frames see through it."""
 
-    vanish_fraction: float = Field(0.5, ge=0, le=1)
+    vanish_fraction: float = Field(0.8, ge=0, le=1)
     """...and in at least this fraction of the frames that see through or onto it from the first frame that
     sees through it on (a point of the table is seen through now and then, an empty place stays empty; twice
-    s0: the neighbouring brick's points fell in the mug's place at 0.2 of all frames)."""
+    s0: the neighbouring brick's points fell in the mug's place at 0.2 of all frames; clutter s0: the soup can
+    beside the brick, seen through at grazing angles, at about 0.6, the brick's place at 1.0). 0.5 until
+    2026-12-20; 0.8 and 0.7 measured on the twelve scans' tracks, 0.8 the better by a little."""
 
     flicker_fraction: float = Field(0.2, ge=0, le=1)
     """A point of the place before the interaction that the frames before it see through in more than this

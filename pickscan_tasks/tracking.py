@@ -814,22 +814,25 @@ class GeometricTracker:
         place.rebuild()
         return place
 
-    def _nearest_piece(self, places: list[tuple[ObjectModel, np.ndarray]], fraction: float) -> ObjectModel | None:
-        """Of the pieces (:func:`clusters`) of each place (with the centre it was searched around), those with
-        at least ``fraction`` of the largest one's points, and of those the one coming nearest to its centre
-        (1: the largest); None when there is none with any point. A place is one piece: what else falls in its reach
-        (a neighbour on the table, stray points) lies apart from it, and a neighbour can be the larger
-        (paper-1 s0: the cracker box, 448 points, beside the brick, 391)."""
+    def _nearest_piece(self, places: list[tuple[ObjectModel, np.ndarray, np.ndarray | None]], fraction: float) -> ObjectModel | None:
+        """Of the pieces (:func:`clusters`) of each place (with the centre it was searched around and, or None,
+        a strength per point), those with at least ``fraction`` of the largest one's points, and of those the one
+        of the highest mean strength, then the one coming nearest to its centre (1: the largest); None when there
+        is none with any point. A place is one piece: what else falls in its reach (a neighbour on the table,
+        stray points) lies apart from it, and a neighbour can be the larger (paper-1 s0: the cracker box, 448
+        points, beside the brick, 391) or nearer (clutter s0: the soup can, 11-13 cm from where the brick's
+        track starts, the brick 16-17 cm: the detected interaction starts after the lift)."""
         pieces = []
-        for place, centre in places:
+        for place, centre, strength in places:
             labels = clusters(place.points, self.params.place_link_m)
             for k in range(labels.max() + 1 if len(labels) else 0):
                 keep = labels == k
-                pieces.append((int(keep.sum()), float(np.linalg.norm(place.points[keep] - centre, axis=1).min()), place, keep))
+                score = float(strength[keep].mean()) if strength is not None else 0.0
+                pieces.append((int(keep.sum()), -score, float(np.linalg.norm(place.points[keep] - centre, axis=1).min()), place, keep))
         if not pieces:
             return None
         biggest = max(n for n, *_ in pieces)
-        _, _, place, keep = min((pc for pc in pieces if pc[0] >= fraction * biggest), key=lambda pc: pc[1])
+        _, _, _, place, keep = min((pc for pc in pieces if pc[0] >= fraction * biggest), key=lambda pc: (pc[1], pc[2]))
         return self._subset(place, keep)
 
     def _states(self, video: VideoSource, place: ObjectModel, frames: range) -> np.ndarray:
@@ -849,16 +852,19 @@ class GeometricTracker:
                 out[i] = np.where(ok & (d > cam[:, 2] + p.vanish_margin_m), -1, np.where(ok & (np.abs(d - cam[:, 2]) <= p.surface_tolerance_m), 1, 0))
         return out
 
-    def _vanished(self, states: np.ndarray) -> np.ndarray:
-        """(N,) bool: the points that the frames of ``states`` (time order, :meth:`_states`) see through often
-        enough once they were first seen through: where the object stood before the hand took it away. The place
-        stays empty once the object has left it, while the table around it is seen on, and through only now
-        and then (where the depth jumps at a grazing angle or the camera pose is off by a pixel); counting from
-        the first time a point is seen through lets an object that leaves its place late still vanish."""
+    def _vanishing(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(N,) bool and (N,) float: the points that the frames of ``states`` (time order, :meth:`_states`) see
+        through often enough once they were first seen through, where the object stood before the hand took it
+        away, and for each point the fraction of its views seeing through it from its first one on (its
+        strength). The place stays empty once the object has left it, while the table around it is seen on,
+        and through only now and then (where the depth jumps at a grazing angle or the camera pose is off by a
+        pixel); counting from the first time a point is seen through lets an object that leaves its place late
+        still vanish."""
         p = self.params
         through = (states == -1).sum(axis=0)
         on_after = ((states == 1) & (np.cumsum(states == -1, axis=0) > 0)).sum(axis=0)
-        return (through >= p.vanish_min_frames) & (through >= p.vanish_fraction * (through + on_after))
+        strength = through / np.maximum(through + on_after, 1)
+        return (through >= p.vanish_min_frames) & (strength >= p.vanish_fraction), strength
 
     def _still_there(self, states: np.ndarray, settle: int, off_scene: np.ndarray) -> np.ndarray:
         """(N,) bool: the last frame of ``states`` (time order, the window before the interaction) that sees the
@@ -901,14 +907,17 @@ class GeometricTracker:
     def _place_before(self, video: VideoSource, centres: list, frames: range, during: range, reach: float) -> ObjectModel | None:
         """Where the object rested before the interaction: points within ``reach`` of each of ``centres`` (world,
         None = unknown) seen in ``frames`` (before the interaction), still there at the end of them
-        (:meth:`_still_there`) and vanishing in ``during`` (:meth:`_vanished`); the nearest of the large pieces over the centres (:meth:`_nearest_piece`)."""
+        (:meth:`_still_there`) and vanishing in ``during`` (:meth:`_vanishing`); of the large pieces over the
+        centres the one vanishing most clearly, then the nearest (:meth:`_nearest_piece`)."""
         places = []
         for c in centres:
             if c is not None:
                 place = self._place(video, frames, c, reach, off_scene=False)
                 settle = int(np.ceil(self.params.settle_s * video.fps / max(frames.step, 1)))
                 off_scene = video.scene_distance(place.points) >= self.rho_m
-                places.append((self._subset(place, self._still_there(self._states(video, place, frames), settle, off_scene) & self._vanished(self._states(video, place, during))), c))
+                vanished, strength = self._vanishing(self._states(video, place, during))
+                keep = self._still_there(self._states(video, place, frames), settle, off_scene) & vanished
+                places.append((self._subset(place, keep), c, strength[keep]))
         return self._nearest_piece(places, self.params.place_piece_fraction)
 
     def _place_after(self, video: VideoSource, centres: list, frames: range, frames_before: range, reach: float) -> ObjectModel | None:
@@ -920,7 +929,7 @@ class GeometricTracker:
         for c in centres:
             if c is not None:
                 place = self._place(video, frames, c, reach, off_scene=True)
-                places.append((self._subset(place, self._arrived(self._states(video, place, frames), self._states(video, place, frames_before), within)), c))
+                places.append((self._subset(place, self._arrived(self._states(video, place, frames), self._states(video, place, frames_before), within)), c, None))
         # the largest piece: the track can end in the hand, and a hand holding the object still for a few seconds
         # leaves a piece there that arrived too (paper-1 s0's brick)
         return self._nearest_piece(places, 1.0)

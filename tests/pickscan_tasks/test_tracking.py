@@ -303,14 +303,30 @@ def test_nearest_piece_prefers_a_large_piece_near_the_centre_to_the_largest():
     points = np.concatenate([line(0.3, 10), line(0.0, 6), line(-0.1, 2)])
     centre = np.zeros(3)
     # 6 >= 0.5 * 10 competes and is nearest; the 2-point piece is too small to compete
-    assert len(_tracker()._nearest_piece([(place(points), centre)], 0.5)) == 6
+    assert len(_tracker()._nearest_piece([(place(points), centre, None)], 0.5)) == 6
     # only the largest competes (the place after: fraction 1)
-    assert len(_tracker()._nearest_piece([(place(points), centre)], 0.7)) == 10
+    assert len(_tracker()._nearest_piece([(place(points), centre, None)], 0.7)) == 10
     # everything competes: with the centre at x = -0.08 m the 2-point piece (0.01 m) beats the 6-point one (0.08 m)
-    assert len(_tracker()._nearest_piece([(place(points), np.array([-0.08, 0, 0]))], 0.0)) == 2
+    assert len(_tracker()._nearest_piece([(place(points), np.array([-0.08, 0, 0]), None)], 0.0)) == 2
     # over two places the piece nearest to its own place's centre wins: 10 points at 0 m beat 6 at 0.028 m
-    assert len(_tracker()._nearest_piece([(place(points), np.array([-0.02, 0.02, 0])), (place(line(0.3, 10)), np.array([0.3, 0, 0]))], 0.0)) == 10
-    assert _tracker()._nearest_piece([(place(np.zeros((0, 3))), centre)], 0.5) is None
+    assert len(_tracker()._nearest_piece([(place(points), np.array([-0.02, 0.02, 0]), None), (place(line(0.3, 10)), np.array([0.3, 0, 0]), None)], 0.0)) == 10
+    assert _tracker()._nearest_piece([(place(np.zeros((0, 3))), centre, None)], 0.5) is None
+
+
+def test_the_piece_vanishing_most_clearly_wins_over_a_nearer_one():
+    from pickscan_tasks.tracking import ObjectModel
+
+    place = ObjectModel(0.001, 1)
+    line = lambda x0, n: np.stack([x0 + 0.01 * np.arange(n), np.zeros(n), np.zeros(n)], axis=1)  # noqa: E731
+    place.add(np.concatenate([line(0.0, 6), line(0.3, 8)]), np.tile([0.0, 0.0, 1.0], (14, 1)))
+    place.rebuild()
+    # the 6-point piece at the centre is a neighbour seen through now and then (0.6), the 8 points 30 cm off
+    # were seen through in every view (1.0): the object's place, although the track starts farther from it
+    strength = np.where(place.points[:, 0] < 0.2, 0.6, 1.0)
+    chosen = _tracker()._nearest_piece([(place, np.zeros(3), strength)], 0.5)
+    assert len(chosen) == 8 and chosen.points[:, 0].min() > 0.29
+    # equal strengths: the nearest
+    assert len(_tracker()._nearest_piece([(place, np.zeros(3), np.ones(14))], 0.5)) == 6
 
 
 def test_vanished_points_are_seen_through_from_the_first_time_they_are():
@@ -321,8 +337,11 @@ def test_vanished_points_are_seen_through_from_the_first_time_they_are():
         [-1, -1, 1, 1],
     ], np.int8)
     # 0: through 3 of 3 from frame 1; 1: through once; 2: through 1 of 3 (then on twice); 3: through 1 of 3
-    assert _tracker(vanish_min_frames=2, vanish_fraction=0.5)._vanished(states).tolist() == [True, False, False, False]
-    assert _tracker(vanish_min_frames=1, vanish_fraction=0.3)._vanished(states).tolist() == [True, True, True, True]
+    vanished, strength = _tracker(vanish_min_frames=2, vanish_fraction=0.5)._vanishing(states)
+    assert vanished.tolist() == [True, False, False, False]
+    np.testing.assert_allclose(strength, [1.0, 1.0, 1 / 3, 1 / 3])
+    assert _tracker(vanish_min_frames=1, vanish_fraction=0.3)._vanishing(states)[0].tolist() == [True, True, True, True]
+    assert _tracker(vanish_min_frames=1, vanish_fraction=0.5)._vanishing(np.zeros((3, 2), np.int8))[1].tolist() == [0.0, 0.0]  # never seen
 
 
 def test_still_there_needs_the_last_view_on_and_no_flicker():
