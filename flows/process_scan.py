@@ -79,10 +79,16 @@ class _Steps:
         }
 
 
+#: The functions whose worker processes the steps fork (candidates in chunks, tracking per object).
+WORKER_FUNCTIONS = (candidates_chunk, track_object)
+
+
 def prime(scan: Path, config: PickScanConfig) -> None:
-    """Compute the memoized fingerprints a run needs first: the capture's (0.6 s for a 560 MB capture) and the
-    code of the steps (0.35 s). The command calls this while Prefect's temporary server starts up, when a
-    core is idle. Bad input is left to the flow, which reports it."""
+    """Start the worker processes' server (:func:`start_worker_server`) and compute the memoized fingerprints
+    a run needs first: the capture's (0.6 s for a 560 MB capture) and the code of the steps (0.35 s). The
+    command calls this while Prefect's temporary server starts up, when a core is idle. Bad input is left to
+    the flow, which reports it."""
+    start_worker_server(*WORKER_FUNCTIONS)
     for step_task in (camera_task, static_end_task, initial_cloud_task, refine_poses_task, moving_task, arm_task, candidates_task, interactions_task, best_frames_task, track_object_task):
         code_fingerprint(step_task.fn.__module__)
     try:
@@ -106,7 +112,7 @@ def scene_steps(step: _Steps, inp: StoreRef, c: PickScanConfig) -> tuple[StoreRe
     """Steps 1–7 on the ingested capture ``inp``: camera, static phase, initial cloud, refined poses, moving
     distance, arm and candidates, all that discovery's seeds and tracking read. Returns the ``static`` and
     ``candidates`` references (the last depends on all the others)."""
-    start_worker_server(candidates_chunk, track_object)  # the workers' server starts up while the steps before run
+    start_worker_server(*WORKER_FUNCTIONS)  # the workers' server starts up while the steps before run (if prime has not)
     # Odometry's parameters concern only captures without poses; elsewhere they must not invalidate the cache.
     has_poses = bool(ScanStore.open(Path(inp.store), mode="r").input.attrs.get("has_poses"))
     camera = step(camera_task, "camera", (inp,), None if has_poses else c.odometry)
