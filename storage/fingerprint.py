@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import mmap
+import os
 from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -40,17 +40,22 @@ def fingerprint_paths(paths: Iterable[Path]) -> str:
 
 
 def _file_digest(file: Path) -> bytes:
-    """Hash of a file's bytes: of the hashes of its blocks of ``_BLOCK`` bytes, in order, hashed on a thread per
-    core (hashing releases the GIL; a 560 MB capture took 1.07 s on one core, and every run hashes its capture)."""
+    """Hash of a file's bytes: of the hashes of its blocks of ``_BLOCK`` bytes, in order, each block read and
+    hashed by a thread of one per core (reading and hashing release the GIL; a 560 MB capture took 1.07 s on
+    one core, and every run hashes its capture). Blocks are read, not mapped: a mapped file's pages would
+    count in the process's resident memory."""
     size = file.stat().st_size
     digest = _new()
     if size <= _BLOCK:
         digest.update(_new(file.read_bytes()).digest())
         return digest.digest()
-    with open(file, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as mapped:
+    fd = os.open(file, os.O_RDONLY)
+    try:
         with ThreadPoolExecutor(default_workers(), thread_name_prefix="fingerprint") as pool:
-            for block_digest in pool.map(lambda start: _new(mapped[start : start + _BLOCK]).digest(), range(0, size, _BLOCK)):
+            for block_digest in pool.map(lambda start: _new(os.pread(fd, _BLOCK, start)).digest(), range(0, size, _BLOCK)):
                 digest.update(block_digest)
+    finally:
+        os.close(fd)
     return digest.digest()
 
 
