@@ -55,8 +55,8 @@ class VoxelAccumulator:
     """Streaming voxel fusion: per voxel, the sum and number of its points and the number of frames that saw it.
 
     The voxels live in a hash table (:func:`pickscan_tasks.kernels.voxel_frame_into`) that a frame's points go
-    into in one pass; the sums are those of per-frame sorting and merging in frame order, to the bit, at a
-    sixth of the time (sorting took 2.1 s of clutter s0's 173 fused frames).
+    into in one pass; the sums are those of per-frame sorting and merging in frame order, to the bit, in a
+    third of the time (clutter s0's 173 fused frames: 0.5-0.6 s against 1.35-1.6 s sorting).
     """
 
     def __init__(self, voxel: float) -> None:
