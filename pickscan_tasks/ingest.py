@@ -21,7 +21,7 @@ def source_fingerprint(scan: Path, params: IngestParams) -> str:
     """Fingerprint of the capture's bytes (and its IMU sidecar, if named) together with the ingest parameters."""
     paths = [Path(scan)] + ([Path(params.imu)] if params.imu else [])
     if all(p.is_file() for p in paths):
-        source = _files_fingerprint(tuple((str(p.absolute()), p.stat().st_mtime_ns, p.stat().st_size) for p in paths))
+        source = _files_fingerprint(tuple((str(p.absolute()), st.st_mtime_ns, st.st_size) for p, st in ((p, p.stat()) for p in paths)))
     else:  # a folder's own modification time does not follow its files' contents
         source = fingerprint_paths(paths)
     return fingerprint_record({"source": source, "params": params.model_dump(mode="json"), "code": code_fingerprint(__name__)})

@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from pickscan_tasks.common import CAMERA_GROUP, STEP_CACHE_POLICY, FramesInOrder, StoreRef, camera_poses, writing_step
 from pickscan_tasks.config import InitialCloudParams
-from pickscan_tasks.kernels import EMPTY_KEY, VOXEL_COLUMNS, VOXEL_KEY, VOXEL_SUM_X, VOXEL_VIEWS, back_project_into, rehash_voxels_into, trilinear_distance_into, voxel_frame_into
+from pickscan_tasks.kernels import EMPTY_KEY, VOXEL_COLUMNS, VOXEL_KEY, VOXEL_POINTS, VOXEL_SUM_X, VOXEL_VIEWS, back_project_into, rehash_voxels_into, trilinear_distance_into, voxel_frame_into
 from storage.capture import default_workers
 from storage.errors import ScanInputError
 from storage.store import ScanStore
@@ -41,14 +41,6 @@ def world_points(depth: np.ndarray, K: np.ndarray, pose: np.ndarray, depth_trunc
     out = np.empty((*depth.shape, 3), np.float32)
     back_project_into(np.ascontiguousarray(depth, np.float32), np.asarray(K, np.float64), np.asarray(pose, np.float64), float(depth_trunc), out)
     return out
-
-
-def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
-    """(N,3) metres -> (N,) int64 keys of the voxels (cells of size ``voxel`` aligned at the origin) holding them."""
-    ijk = np.floor(points / voxel).astype(np.int64) + _KEY_OFFSET
-    if (ijk < 0).any() or (ijk >= (1 << _KEY_BITS)).any():
-        raise ValueError("points lie too far from the origin for the voxel key range")
-    return (ijk[:, 0] << (2 * _KEY_BITS)) | (ijk[:, 1] << _KEY_BITS) | ijk[:, 2]
 
 
 class VoxelAccumulator:
@@ -101,10 +93,9 @@ class VoxelAccumulator:
         """(M,3) float32 centroids of the voxels seen in at least ``min_views`` frames, in voxel key order."""
         keys = self._table[:, VOXEL_KEY]
         used = np.flatnonzero(keys != EMPTY_KEY)
-        used = used[np.argsort(keys[used])]
-        stats = self._table.view(np.float64)[used, VOXEL_SUM_X : VOXEL_VIEWS + 1]
-        keep = stats[:, 4] >= min_views
-        return (stats[keep, :3] / stats[keep, 3:4]).astype(np.float32)
+        values = self._table.view(np.float64)[used[np.argsort(keys[used])]]
+        kept = values[values[:, VOXEL_VIEWS] >= min_views]
+        return (kept[:, VOXEL_SUM_X : VOXEL_SUM_X + 3] / kept[:, VOXEL_POINTS, None]).astype(np.float32)
 
 
 @dataclass(frozen=True)

@@ -469,8 +469,8 @@ def voxel_frame_into(points: np.ndarray, voxel: np.float32, key_offset: int, key
     followed by a merge in frame order would: each voxel's frame sum is accumulated in the frame's point order
     (float64), then added to the voxel's running sum; the voxel's view count grows by one per frame.
 
-    Keys are those of :func:`pickscan_tasks.initial_cloud.voxel_keys`: ``floor(p / voxel)`` in float32 plus
-    ``key_offset``, ``key_bits`` bits per axis, x highest.
+    A point's voxel key packs ``floor(p / voxel)`` (in float32) plus ``key_offset`` for x, y and z, ``key_bits``
+    bits each, x highest: cells of size ``voxel`` aligned at the origin.
 
     Args:
         points: (N,3) float32; rows with a NaN or infinite coordinate are skipped.
@@ -501,7 +501,7 @@ def voxel_frame_into(points: np.ndarray, voxel: np.float32, key_offset: int, key
                 return -1
             key = (key << key_bits) | q
         if key != previous_key:  # neighbouring pixels often share a voxel: no lookup then
-            slot = np.int64(_slot_of(key, table, shift))
+            slot = _slot_of(key, table, shift)
             previous_key = key
         if table[slot, VOXEL_KEY] == EMPTY_KEY:
             table[slot, VOXEL_KEY] = key

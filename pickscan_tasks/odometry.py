@@ -122,7 +122,6 @@ class RGBDAligner:
     def __init__(self, K: np.ndarray, params: OdometryParams) -> None:
         o3d = _open3d()
         odometry = o3d.t.pipelines.odometry
-        self._odometry, self._tensor = odometry.rgbd_odometry_multi_scale, o3d.core.Tensor
         self.K = o3d.core.Tensor(np.asarray(K, dtype="=f8"))
         self.criteria = [odometry.OdometryConvergenceCriteria(n) for n in params.iterations]
         self.loss = odometry.OdometryLossParams(params.max_correspondence_m, params.huber_m)
@@ -130,9 +129,10 @@ class RGBDAligner:
         self.depth_max = params.depth_max_m
 
     def align(self, source: o3d.t.geometry.RGBDImage, target: o3d.t.geometry.RGBDImage, init: np.ndarray) -> tuple[np.ndarray, float]:
+        o3d = _open3d()
         try:
-            result = self._odometry(
-                source, target, self.K, self._tensor(np.asarray(init, dtype="=f8")), 1.0, self.depth_max, self.criteria, self.method, self.loss
+            result = o3d.t.pipelines.odometry.rgbd_odometry_multi_scale(
+                source, target, self.K, o3d.core.Tensor(np.asarray(init, dtype="=f8")), 1.0, self.depth_max, self.criteria, self.method, self.loss
             )
         except RuntimeError:  # Open3D raises on a singular system (no depth, a featureless view): a failed step
             return init, 0.0

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pickscan_tasks.initial_cloud import DistanceGrid, VoxelAccumulator, dominant_plane, voxel_keys, world_points
+from pickscan_tasks.initial_cloud import DistanceGrid, VoxelAccumulator, dominant_plane, world_points
 
 
 def test_world_points_pins_pixel_to_point():
@@ -20,9 +20,16 @@ def test_world_points_pins_pixel_to_point():
     assert np.isnan(pts[1, 2]).all()  # no depth
 
 
-def test_voxel_keys_separate_neighbouring_voxels():
-    k = voxel_keys(np.array([[0.001, 0.001, 0.001], [0.009, 0.009, 0.009], [0.011, 0, 0], [-0.001, 0, 0]]), 0.01)
-    assert k[0] == k[1] and len(set(k.tolist())) == 3
+def test_voxels_are_cells_aligned_at_the_origin():
+    acc = VoxelAccumulator(voxel=0.01)
+    acc.add_frame(np.array([[0.001, 0.001, 0.001], [0.009, 0.009, 0.009], [0.011, 0, 0], [-0.001, 0, 0]]))
+    np.testing.assert_allclose(acc.cloud(min_views=1), [[-0.001, 0, 0], [0.005, 0.005, 0.005], [0.011, 0, 0]], rtol=1e-6)  # key order
+
+
+def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """The accumulator's key convention, written out: floor(p / voxel) + 2^20 per axis, 21 bits each, x highest."""
+    ijk = np.floor(points / voxel).astype(np.int64) + (1 << 20)
+    return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
 
 
 def test_accumulator_counts_views_per_frame_and_averages_points():
@@ -41,7 +48,7 @@ def _sorted_fusion(frames: list[np.ndarray], voxel: float, min_views: int) -> np
     keys, sums = [], []
     for pts in frames:
         pts = pts[np.isfinite(pts).all(axis=1)]
-        uk, inv = np.unique(voxel_keys(pts, voxel), return_inverse=True)
+        uk, inv = np.unique(_voxel_keys(pts, voxel), return_inverse=True)
         frame = np.stack([np.bincount(inv, weights=pts[:, d], minlength=len(uk)) for d in range(3)] + [np.bincount(inv, minlength=len(uk)).astype(float), np.ones(len(uk))], axis=1)
         keys.append(uk)
         sums.append(frame)
