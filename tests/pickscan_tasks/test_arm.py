@@ -13,6 +13,7 @@ from pickscan_tasks.arm import (
     arm_learning_mask,
     border_components,
     colour_bins,
+    arm_part_colours,
     later_arm_colours,
     near_points,
     scene_and_arm_samples,
@@ -209,3 +210,41 @@ def test_later_arm_colours_keep_arm_like_novel_and_recurring_colours_not_a_held_
     once = [regions[0]] + [px(SKIN, 300) for _ in range(3)]
     assert BLUE not in {tuple(c) for c in later_arm_colours(once, first, scene)}
     assert later_arm_colours([], first, scene).shape == (0, 3)
+
+
+def test_arm_part_colours_are_those_recurring_in_two_to_five_of_ten_later_frames():
+    def px(colour, n):
+        return np.tile(np.array(colour, np.uint8), (n, 1))
+
+    scene = np.concatenate([px(WOOD, 9000), px(RED, 500), px(BLUE, 500)])
+    first = ColourModel.learn(px(SKIN, 1000), scene, 32)
+    # ten later frames of skin; a blue sleeve in four of them (0.4), the red object held in three (0.3)
+    regions = [px(SKIN, 300) for _ in range(10)]
+    for f in range(4):
+        regions[f] = np.concatenate([regions[f], px(BLUE, 100)])
+    for f in range(4, 7):
+        regions[f] = np.concatenate([regions[f], px(RED, 100)])
+    part = arm_part_colours(regions, first, scene)
+    assert part.shape == (400, 3) and (part == np.array(BLUE, np.uint8)).all()
+    assert BLUE not in {tuple(c) for c in later_arm_colours(regions, first, scene)}  # 0.4 < RECURRING_FRAME_SHARE
+    # in five of ten the sleeve recurs for later_arm_colours and is no separate part; in three of ten it is neither
+    regions[4] = np.concatenate([px(SKIN, 300), px(BLUE, 100)])
+    assert arm_part_colours(regions, first, scene).shape == (0, 3)
+    assert BLUE in {tuple(c) for c in later_arm_colours(regions, first, scene)}
+    assert arm_part_colours(regions[3:], first, scene).shape == (0, 3)
+    assert arm_part_colours([], first, scene).shape == (0, 3)
+
+
+def test_a_part_learned_alone_raises_only_its_colours():
+    def px(colour, n):
+        return np.tile(np.array(colour, np.uint8), (n, 1))
+
+    scene = np.concatenate([px(WOOD, 9000), px(BLUE, 100)])
+    hand = ColourModel.learn(px(SKIN, 1000), scene, 32)
+    pooled = ColourModel.learn(np.concatenate([px(SKIN, 1000), px(BLUE, 9000)]), scene, 32)
+    both = hand.with_part(ColourModel.learn(px(BLUE, 9000), scene, 32))
+    skin, blue, wood = (np.array([c], np.uint8) for c in (SKIN, BLUE, WOOD))
+    # pooling dilutes the skin by the sleeve's samples (log 10), the part does not
+    assert hand.score(skin)[0] - pooled.score(skin)[0] == pytest.approx(np.log(10), abs=1e-3)
+    assert both.score(skin)[0] == hand.score(skin)[0] and both.score(wood)[0] == hand.score(wood)[0]
+    assert both.score(blue)[0] == pytest.approx(np.log(1 / (100 / 9100)), abs=1e-3) and hand.score(blue)[0] < 0
