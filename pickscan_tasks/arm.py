@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 from pickscan_tasks.common import STEP_CACHE_POLICY, FramesPrefetched, StoreRef, float16_threshold, for_each_chunk, to_float32, writing_step
 from pickscan_tasks.config import ArmParams
 from pickscan_tasks.initial_cloud import load_grid, world_points
-from pickscan_tasks.kernels import arm_seed_into, colour_bins_into, plane_pixels_into
+from pickscan_tasks.kernels import arm_seed_into, colour_bins_into, kept_labels_into, masked_label_counts_into, plane_pixels_into
 from pickscan_tasks.moving import occluders
 from pickscan_tasks.progress import frame_progress
 from storage.errors import ScanInputError
@@ -216,22 +216,25 @@ def appearance_arm_mask(rgb: np.ndarray, distance: np.ndarray, model: ColourMode
     # object it holds.
     grouped = cv2.dilate(candidate.astype(np.uint8), _GROUP)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(grouped, connectivity=8)
-    keep = _near_border(stats, h, w)
-    keep[0] = False
-    if keep.any() and not keep[1:].all():
-        near = cv2.distanceTransform((~keep[labels]).astype(np.uint8), cv2.DIST_L2, 3) <= REACH_PX
-        keep[labels[near]] = True
-        keep[0] = False
-    area = np.bincount(labels[candidate], minlength=n)
     # Every region of arm size counts: a hand wrapped around a held object is often cut off from its sleeve
     # by the object (keeping only regions comparable to the largest lost it: arm IoU 0.877 -> 0.882 on
     # paper-1 s0 and 0.858 -> 0.865 on paper-2 s0 without that rule, precision unchanged at 0.997/0.993).
-    keep &= area >= int(round(params.min_area_fraction * h * w))
-    arm = candidate & keep[labels]
+    area = np.zeros(n, np.int64)
+    masked_label_counts_into(labels, candidate, area)
+    large = area >= int(round(params.min_area_fraction * h * w))
+    keep = _near_border(stats, h, w)
+    keep[0] = False
+    # Only a large group can be kept for being near one at the border: without one the distance transform,
+    # a fifth of the step, is skipped.
+    if keep.any() and (large[1:] & ~keep[1:]).any():
+        near = cv2.distanceTransform((~keep[labels]).astype(np.uint8), cv2.DIST_L2, 3) <= REACH_PX
+        keep[labels[near]] = True
+        keep[0] = False
+    keep &= large
+    arm = np.empty((h, w), bool)
     # A depth-less colour blob alone is not an arm: require real moving pixels in it.
-    with np.errstate(invalid="ignore"):
-        if not (arm & (distance >= rho_compared)).any():
-            return np.zeros((h, w), bool)
+    if not kept_labels_into(labels, candidate, keep, distance, rho_compared, arm):
+        return np.zeros((h, w), bool)
     return arm
 
 

@@ -353,6 +353,43 @@ def arm_seed_into(ycc: np.ndarray, log_odds: np.ndarray, luma_levels: int, chrom
 
 
 @numba.njit(cache=True, nogil=True)
+def masked_label_counts_into(labels: np.ndarray, mask: np.ndarray, out: np.ndarray) -> None:
+    """``out[l]`` += the number of pixels labelled ``l`` where ``mask`` is true (``np.bincount(labels[mask])``).
+
+    Args:
+        labels: (h,w) int32 component labels in ``0 .. len(out) - 1``.
+        mask: (h,w) bool.
+        out: (n,) int64, added to.
+    """
+    h, w = labels.shape
+    for v in range(h):
+        for u in range(w):
+            if mask[v, u]:
+                out[labels[v, u]] += 1
+
+
+@numba.njit(cache=True, nogil=True)
+def kept_labels_into(labels: np.ndarray, mask: np.ndarray, keep: np.ndarray, distance: np.ndarray, rho: np.float32, out: np.ndarray) -> bool:
+    """``out = mask & keep[labels]``, and whether a kept pixel is off the scene (distance at least ``rho``; NaN,
+    no depth, is not).
+
+    Args:
+        labels: (h,w) int32 component labels; mask: (h,w) bool; keep: (n,) bool per label.
+        distance: (h,w) float32 metres, NaN without depth.
+        out: (h,w) bool, filled.
+    """
+    h, w = labels.shape
+    moving = False
+    for v in range(h):
+        for u in range(w):
+            kept = mask[v, u] and keep[labels[v, u]]
+            out[v, u] = kept
+            if kept and distance[v, u] >= rho:
+                moving = True
+    return moving
+
+
+@numba.njit(cache=True, nogil=True)
 def plane_pixels_into(depth: np.ndarray, rows: np.ndarray, columns: np.ndarray, offset: np.float32, tolerance: np.float32, out: np.ndarray) -> None:
     """``out[v,u] = |depth[v,u] * (rows[v] + columns[u]) + offset| < tolerance`` in float32 (NaN depth: False):
     a plane's pixels from the depth alone (see :meth:`pickscan_tasks.arm.TablePlane.pixels`).

@@ -164,3 +164,33 @@ def test_arm_seed_is_arm_colour_off_scene_and_off_table():
     arm_seed_into(ycc, log_odds, L, C, np.float32(1.0), distance, np.float32(0.02), np.zeros((0, 0), bool), out)
     np.testing.assert_array_equal(out, coloured & off_scene)
     assert out[0, :3].tolist() == coloured[0, :3].tolist()  # depth-less pixels go by colour alone
+
+
+def test_label_counts_and_kept_labels_match_their_numpy_definitions():
+    from pickscan_tasks.kernels import kept_labels_into, masked_label_counts_into
+
+    labels = np.array([[0, 1, 1], [2, 2, 0], [2, 3, 3]], np.int32)
+    mask = np.array([[True, True, False], [True, True, True], [False, True, False]])
+    counts = np.zeros(4, np.int64)
+    masked_label_counts_into(labels, mask, counts)
+    assert counts.tolist() == [2, 1, 2, 1]  # by hand: label 0 at (0,0) and (1,2); 2 at (1,0), (1,1)
+    np.testing.assert_array_equal(counts, np.bincount(labels[mask], minlength=4))
+
+    keep = np.array([False, False, True, True])
+    distance = np.full((3, 3), 0.001, np.float32)
+    out = np.empty((3, 3), bool)
+    assert not kept_labels_into(labels, mask, keep, distance, np.float32(0.02), out)  # kept pixels all on the scene
+    np.testing.assert_array_equal(out, mask & keep[labels])
+    distance[2, 1] = np.nan  # no depth is not off the scene
+    assert not kept_labels_into(labels, mask, keep, distance, np.float32(0.02), out)
+    distance[1, 1] = 0.02  # at rho: off the scene
+    assert kept_labels_into(labels, mask, keep, distance, np.float32(0.02), out)
+    distance[1, 1], distance[0, 1] = 0.0, 0.5  # off the scene, but label 1 is not kept
+    assert not kept_labels_into(labels, mask, keep, distance, np.float32(0.02), out)
+
+    rng = np.random.default_rng(5)
+    labels = rng.integers(0, 7, (40, 30)).astype(np.int32)
+    mask = rng.random((40, 30)) < 0.5
+    counts = np.zeros(7, np.int64)
+    masked_label_counts_into(labels, mask, counts)
+    np.testing.assert_array_equal(counts, np.bincount(labels[mask], minlength=7))
