@@ -13,7 +13,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, Protocol
 
 import cv2
 import numpy as np
@@ -474,6 +475,31 @@ class NoArm:
         return np.zeros(distance.shape, bool)
 
 
+#: How many frames ahead of the learning the helper thread of :func:`make_segmenter` computes in-front pixels.
+IN_FRONT_AHEAD = 6
+
+
+class _Ahead:
+    """``compute(key)`` for ``keys`` asked for in about that order, computed on a helper thread up to ``depth``
+    keys ahead of the last one asked for; a key asked for again, or out of order, is computed in the caller."""
+
+    def __init__(self, compute: Callable, keys: list, depth: int) -> None:
+        self.compute, self.keys, self.depth = compute, keys, depth
+        self.next = 0
+        self.pending: dict = {}
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="arm-ahead")
+
+    def get(self, key):
+        while self.next < len(self.keys) and len(self.pending) < self.depth:
+            self.pending[self.keys[self.next]] = self.pool.submit(self.compute, self.keys[self.next])
+            self.next += 1
+        future = self.pending.pop(key, None)
+        return self.compute(key) if future is None else future.result()
+
+    def close(self) -> None:
+        self.pool.shutdown(cancel_futures=True)
+
+
 def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: float, depth_trunc: float) -> ArmSegmenter:
     """Build the configured backend for this store (learning the appearance model when that is the backend)."""
     if params.backend == "onnx":
@@ -515,11 +541,19 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
     depth, distance, rgb = (FramesPrefetched(a, wanted) for a in (store.input["depth"], store.root["moving"]["distance"], store.input["rgb"]))
     in_front: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     arm_of: dict[int, np.ndarray] = {}
+    # Each frame's in-front pixels need nothing from the others: a helper thread computes them a few frames
+    # ahead, in the order the learning asks for them, while it compares frames (a third of the learning).
+    helper_depth = FramesPrefetched(store.input["depth"], wanted)  # its own: the reader is not thread-safe
+
+    def in_front_of(f: int) -> tuple[np.ndarray, np.ndarray]:
+        points = world_points(helper_depth[f], store.K, poses[f], depth_trunc)
+        return points, occluders(points, poses[f][:3, 3], grid, rho)
+
+    ahead = _Ahead(in_front_of, list(dict.fromkeys(wanted)), IN_FRONT_AHEAD)
 
     def occluding(f: int) -> tuple[np.ndarray, np.ndarray]:
         if f not in in_front:
-            points = world_points(depth[f], store.K, poses[f], depth_trunc)
-            in_front[f] = (points, occluders(points, poses[f][:3, 3], grid, rho))
+            in_front[f] = ahead.get(f)
         return in_front[f]
 
     def arm_region(f: int, lag: int) -> tuple[np.ndarray, np.ndarray]:
@@ -543,35 +577,38 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
             arm_of.pop(g, None)
         return arm_of[f], persistent
 
-    plane = store.root["initial_cloud"].attrs.get("table_plane")
-    table = None if plane is None or params.table_plane_m <= 0 else TablePlane(np.asarray(plane, np.float64), params.table_plane_m)
-    masks, objects, learn_rgb, table_learn = [], [], [], []
-    for f in learn:
-        region, persistent = arm_region(f, lag)
-        masks.append(region)
-        learn_rgb.append(rgb[f])
+    try:
+        plane = store.root["initial_cloud"].attrs.get("table_plane")
+        table = None if plane is None or params.table_plane_m <= 0 else TablePlane(np.asarray(plane, np.float64), params.table_plane_m)
+        masks, objects, learn_rgb, table_learn = [], [], [], []
+        for f in learn:
+            region, persistent = arm_region(f, lag)
+            masks.append(region)
+            learn_rgb.append(rgb[f])
+            if table is not None:
+                table_learn.append(table.pixels(depth[f], store.K, poses[f]))
+            # static things the cloud missed: their colours are the scene's; not what is grouped with the arm region,
+            # a slow arm's part still where it was (paper-3 s2: once the whole arm, the hand's skin then scene-coloured)
+            objects.append(rgb[f][persistent & ~touching(persistent | region, region)])
+        scene_frames = np.unique(np.linspace(0, max(0, static_end - 1), num=min(static_end, 20)).astype(int))
+        table_scene = None
         if table is not None:
-            table_learn.append(table.pixels(depth[f], store.K, poses[f]))
-        # static things the cloud missed: their colours are the scene's; not what is grouped with the arm region,
-        # a slow arm's part still where it was (paper-3 s2: once the whole arm, the hand's skin then scene-coloured)
-        objects.append(rgb[f][persistent & ~touching(persistent | region, region)])
-    scene_frames = np.unique(np.linspace(0, max(0, static_end - 1), num=min(static_end, 20)).astype(int))
-    table_scene = None
-    if table is not None:
-        scene_depth = store.input["depth"].get_orthogonal_selection((scene_frames,))
-        table_scene = np.stack([table.pixels(d, store.K, poses[f]) for d, f in zip(scene_depth, scene_frames)])
-    arm_px, scene_px = scene_and_arm_samples(
-        np.stack(learn_rgb), np.stack(masks), store.input["rgb"].get_orthogonal_selection((scene_frames,)), objects_rgb=np.concatenate(objects),
-        table_learn=np.stack(table_learn) if table is not None else None, table_scene=table_scene,
-    )
-    model = ColourModel.learn(arm_px, scene_px, params.color_bins)
-    if later:
-        regions = [rgb[f][arm_region(f, later_lag)[0]] for f in later]
-        first = model
-        model = ColourModel.learn(np.concatenate([arm_px, later_arm_colours(regions, first, scene_px)]), scene_px, params.color_bins)
-        part = arm_part_colours(regions, first, scene_px)
-        if len(part):
-            model = model.with_part(ColourModel.learn(part, scene_px, params.color_bins))
+            scene_depth = store.input["depth"].get_orthogonal_selection((scene_frames,))
+            table_scene = np.stack([table.pixels(d, store.K, poses[f]) for d, f in zip(scene_depth, scene_frames)])
+        arm_px, scene_px = scene_and_arm_samples(
+            np.stack(learn_rgb), np.stack(masks), store.input["rgb"].get_orthogonal_selection((scene_frames,)), objects_rgb=np.concatenate(objects),
+            table_learn=np.stack(table_learn) if table is not None else None, table_scene=table_scene,
+        )
+        model = ColourModel.learn(arm_px, scene_px, params.color_bins)
+        if later:
+            regions = [rgb[f][arm_region(f, later_lag)[0]] for f in later]
+            first = model
+            model = ColourModel.learn(np.concatenate([arm_px, later_arm_colours(regions, first, scene_px)]), scene_px, params.color_bins)
+            part = arm_part_colours(regions, first, scene_px)
+            if len(part):
+                model = model.with_part(ColourModel.learn(part, scene_px, params.color_bins))
+    finally:
+        ahead.close()
     return AppearanceSegmenter(model, static_end, rho, params, None if table is None else StoreTable(table, store.input["depth"], poses, store.K))
 
 
