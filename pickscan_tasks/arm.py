@@ -394,7 +394,7 @@ RECURRING_FRAME_SHARE = 0.5
 #: A colour the first seconds did not show that recurs in at least ARM_PART_FRAME_SHARE of the later frames (less
 #: often than RECURRING_FRAME_SHARE) is a part of the arm that is often out of view: paper-3 s1's blue sleeve is in 19
 #: of its 44 later frames, while a handled object of the benchmark's three-object scans fills at most about a third
-#: of them. No other scan of the benchmark has such a colour.
+#: of them. Two other scans of the benchmark have one such colour each (paper-2 s2, paper-3 s0: a shade of the hand).
 ARM_PART_FRAME_SHARE = 0.4
 
 
