@@ -394,8 +394,14 @@ RECURRING_FRAME_SHARE = 0.5
 #: A colour the first seconds did not show that recurs in at least ARM_PART_FRAME_SHARE of the later frames (less
 #: often than RECURRING_FRAME_SHARE) is a part of the arm that is often out of view: paper-3 s1's blue sleeve is in 19
 #: of its 44 later frames, while a handled object of the benchmark's three-object scans fills at most about a third
-#: of them. Two other scans of the benchmark have one such colour each (paper-2 s2, paper-3 s0: a shade of the hand).
+#: of them.
 ARM_PART_FRAME_SHARE = 0.4
+
+#: Such a colour must also be rare in the scene, fewer than this share of its samples (8 times the share of a
+#: uniform spread): paper-2 s2 learned a shade that fills 5.7 % of its scene, seen at the edges of the arm regions in
+#: 18 of 38 later frames, and its sugar box lost 0.09 of mask IoU to the arm. The sleeves of paper-3 s1 and s0
+#: fill 4.9e-4 and 1.2e-4.
+ARM_PART_MAX_SCENE_SHARE = 1e-3
 
 
 def _recurring_bins(per_frame: list[np.ndarray], size: int, frame_share: float) -> np.ndarray:
@@ -440,8 +446,9 @@ def later_arm_colours(regions: list[np.ndarray], first: ColourModel, scene_rgb: 
 def arm_part_colours(regions: list[np.ndarray], first: ColourModel, scene_rgb: np.ndarray) -> np.ndarray:
     """The pixels of later arm-like regions whose colour is a part of the arm often out of view (a sleeve the
     camera sees in fewer than half of the frames): not arm-like to the first model (log-odds < 0), not new to the
-    scene, recurring in at least :data:`ARM_PART_FRAME_SHARE` but fewer than :data:`RECURRING_FRAME_SHARE` of the
-    later frames (more often, or new to the scene, :func:`later_arm_colours` keeps it already).
+    scene but rare in it (:data:`ARM_PART_MAX_SCENE_SHARE`), recurring in at least :data:`ARM_PART_FRAME_SHARE`
+    but fewer than :data:`RECURRING_FRAME_SHARE` of the later frames (more often, or new to the scene,
+    :func:`later_arm_colours` keeps it already).
 
     Args and layout as :func:`later_arm_colours`. Returns (K,3) uint8, often K = 0.
     """
@@ -452,7 +459,7 @@ def arm_part_colours(regions: list[np.ndarray], first: ColourModel, scene_rgb: n
     scene_share = np.bincount(colour_bins(scene_rgb, first.bins).ravel(), minlength=size) / max(len(scene_rgb), 1)
     per_frame = [colour_bins(r, first.bins) for r in regions]
     part = _recurring_bins(per_frame, size, ARM_PART_FRAME_SHARE) & ~_recurring_bins(per_frame, size, RECURRING_FRAME_SHARE)
-    part &= (first.log_odds < 0) & (scene_share >= NOVEL_SCENE_PROBABILITY)
+    part &= (first.log_odds < 0) & (scene_share >= NOVEL_SCENE_PROBABILITY) & (scene_share < ARM_PART_MAX_SCENE_SHARE)
     b = np.concatenate(per_frame)
     return np.concatenate(regions)[part[b]]
 

@@ -212,11 +212,12 @@ def test_later_arm_colours_keep_arm_like_novel_and_recurring_colours_not_a_held_
     assert later_arm_colours([], first, scene).shape == (0, 3)
 
 
-def test_arm_part_colours_are_those_recurring_in_two_to_five_of_ten_later_frames():
+def test_arm_part_colours_recur_in_four_of_ten_later_frames_and_are_rare_in_the_scene():
     def px(colour, n):
         return np.tile(np.array(colour, np.uint8), (n, 1))
 
-    scene = np.concatenate([px(WOOD, 9000), px(RED, 500), px(BLUE, 500)])
+    # the scene: wood, a red object, a few blue pixels (5e-4 of it: rare, not new)
+    scene = np.concatenate([px(WOOD, 9495), px(RED, 500), px(BLUE, 5)])
     first = ColourModel.learn(px(SKIN, 1000), scene, 32)
     # ten later frames of skin; a blue sleeve in four of them (0.4), the red object held in three (0.3)
     regions = [px(SKIN, 300) for _ in range(10)]
@@ -233,6 +234,11 @@ def test_arm_part_colours_are_those_recurring_in_two_to_five_of_ten_later_frames
     assert BLUE in {tuple(c) for c in later_arm_colours(regions, first, scene)}
     assert arm_part_colours(regions[3:], first, scene).shape == (0, 3)
     assert arm_part_colours([], first, scene).shape == (0, 3)
+    # a colour filling 5 % of the scene is the scene's, however often the arm regions show it
+    common = np.concatenate([px(WOOD, 9000), px(RED, 500), px(BLUE, 500)])
+    regions[4] = px(SKIN, 300)
+    assert len(arm_part_colours(regions, first, scene)) == 400
+    assert arm_part_colours(regions, ColourModel.learn(px(SKIN, 1000), common, 32), common).shape == (0, 3)
 
 
 def test_a_part_learned_alone_raises_only_its_colours():
