@@ -545,15 +545,17 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
     # learning window), and reading them a batch at a time decodes those chunks concurrently, where frame by
     # frame the learning waited on each in turn (2 of its 5 s on paper-1 s0).
     wanted = [g for frames, lag_ in ((learn, lag), (later, later_lag)) for f in frames for g in (f, *references(f, lag_))]
-    depth, distance, rgb = (FramesPrefetched(a, wanted) for a in (store.input["depth"], store.root["moving"]["distance"], store.input["rgb"]))
+    distance, rgb = (FramesPrefetched(a, wanted) for a in (store.root["moving"]["distance"], store.input["rgb"]))
+    # Each frame's in-front pixels need nothing from the others: a helper thread computes them a few frames
+    # ahead, in the order the learning asks for them, while it compares frames (a third of the learning). It
+    # reads the depth of every frame with a reader of its own (a reader is not thread-safe); the learning
+    # itself reads only its learning frames' depth (for the table's pixels).
+    depth, learn_depth = FramesPrefetched(store.input["depth"], wanted), FramesPrefetched(store.input["depth"], learn)
     in_front: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     arm_of: dict[int, np.ndarray] = {}
-    # Each frame's in-front pixels need nothing from the others: a helper thread computes them a few frames
-    # ahead, in the order the learning asks for them, while it compares frames (a third of the learning).
-    helper_depth = FramesPrefetched(store.input["depth"], wanted)  # its own: the reader is not thread-safe
 
     def in_front_of(f: int) -> tuple[np.ndarray, np.ndarray]:
-        points = world_points(helper_depth[f], store.K, poses[f], depth_trunc)
+        points = world_points(depth[f], store.K, poses[f], depth_trunc)
         return points, occluders(points, poses[f][:3, 3], grid, rho)
 
     ahead = _Ahead(in_front_of, list(dict.fromkeys(wanted)), IN_FRONT_AHEAD)
@@ -593,7 +595,7 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
             masks.append(region)
             learn_rgb.append(rgb[f])
             if table is not None:
-                table_learn.append(table.pixels(depth[f], store.K, poses[f]))
+                table_learn.append(table.pixels(learn_depth[f], store.K, poses[f]))
             # static things the cloud missed: their colours are the scene's; not what is grouped with the arm region,
             # a slow arm's part still where it was (paper-3 s2: once the whole arm, the hand's skin then scene-coloured)
             objects.append(rgb[f][persistent & ~touching(persistent | region, region)])
