@@ -249,18 +249,23 @@ def map_chunks_in_processes(store: ScanStore, work, *args, progress=None, worker
     return ChunkResults(results=[r for r, _ in timed], cpu_s=sum(c for _, c in timed))
 
 
+#: Imported by the worker server after the workers' modules: loads the compiled kernels the workers call.
+WORKER_WARM_UP_MODULE = "pickscan_tasks.worker_warm_up"
+
+
 def _worker_context(*functions) -> multiprocessing.context.BaseContext:
-    """The fork-server context whose server imports the modules of ``functions`` when it starts (a server
-    already running keeps what it imported, and a worker imports what is missing itself)."""
+    """The fork-server context whose server imports the modules of ``functions`` and :data:`WORKER_WARM_UP_MODULE`
+    when it starts (a server already running keeps what it imported, and a worker imports what is missing
+    itself)."""
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(sorted({f.__module__ for f in functions}))
+    context.set_forkserver_preload([*sorted({f.__module__ for f in functions}), WORKER_WARM_UP_MODULE])
     return context
 
 
 def start_worker_server(*functions) -> None:
     """Start the server that :func:`map_chunks_in_processes` and :func:`run_in_worker_process` fork their
-    workers from, without waiting for it: it imports the modules of ``functions`` (2-3 s of CPU on two
-    cores, most of it Prefect's and SciPy's imports) while the steps before run, instead of when the first
+    workers from, without waiting for it: it imports the modules of ``functions`` and loads the compiled
+    kernels (2-3 s of CPU on two cores, most of it Prefect's and SciPy's imports) while the steps before run, instead of when the first
     step that needs it begins. Nothing to do with a single core."""
     from storage.capture import default_workers
 

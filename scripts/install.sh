@@ -45,3 +45,8 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
     fi
     echo "$want" > "$stamp"
 fi
+
+# The package's own bytecode, compiled now (only files changed since the last run): where the environment sets
+# PYTHONDONTWRITEBYTECODE, as this machine's does, every command would otherwise compile flows/, storage/ and
+# pickscan_tasks/ from source again, 0.3-0.4 s of each command's start (and of each worker server's).
+.venv/bin/python -m compileall -q flows storage pickscan_tasks >/dev/null

@@ -38,6 +38,7 @@ from storage.geometry import (
     scale_intrinsics,
 )
 from storage.imu import read_imu_csv
+from storage.resample import shrink_area
 
 REQUIRED_METADATA_KEYS = ("w", "h", "K", "dw", "dh", "fps", "poses")
 
@@ -303,8 +304,8 @@ def decode_jpeg_to_size(data: bytes, full_size: tuple[int, int], out_size: tuple
     """Decode a JPEG of ``full_size`` (w, h) and resize it to ``out_size`` (w, h), RGB uint8.
 
     libjpeg can decode at 1/2, 1/4 or 1/8 scale almost for free; we decode at the smallest such scale that is
-    still at least ``out_size`` and finish with an area resize, which is both faster and less aliased than a
-    bilinear resize of the full image.
+    still at least ``out_size`` and finish with an area resize (:func:`storage.resample.shrink_area`), which is
+    both faster and less aliased than a bilinear resize of the full image.
     """
     w, h = full_size
     ow, oh = out_size
@@ -317,7 +318,8 @@ def decode_jpeg_to_size(data: bytes, full_size: tuple[int, int], out_size: tuple
     if img.shape[:2] != expect:
         raise ScanInputError(where, f"JPEG is {img.shape[1] * factor}x{img.shape[0] * factor}, metadata says {w}x{h}", frame)
     if (img.shape[1], img.shape[0]) != (ow, oh):
-        img = cv2.resize(img, (ow, oh), interpolation=cv2.INTER_AREA)
+        shrinks = img.shape[1] >= ow and img.shape[0] >= oh  # a colour image smaller than the depth is enlarged
+        img = shrink_area(img, (ow, oh)) if shrinks else cv2.resize(img, (ow, oh), interpolation=cv2.INTER_AREA)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
