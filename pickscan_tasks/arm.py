@@ -11,10 +11,9 @@
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Protocol
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -22,7 +21,7 @@ import zarr
 from prefect import task
 from scipy.spatial import cKDTree
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, FramesPrefetched, StoreRef, float16_threshold, for_each_chunk, to_float32, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, ComputedAhead, FramesPrefetched, StoreRef, float16_threshold, for_each_chunk, to_float32, writing_step
 from pickscan_tasks.config import ArmParams
 from pickscan_tasks.initial_cloud import load_grid, world_points
 from pickscan_tasks.kernels import arm_seed_into, colour_bins_into, kept_labels_into, masked_label_counts_into, plane_pixels_into
@@ -486,27 +485,6 @@ class NoArm:
 IN_FRONT_AHEAD = 6
 
 
-class _Ahead:
-    """``compute(key)`` for ``keys`` asked for in about that order, computed on a helper thread up to ``depth``
-    keys ahead of the last one asked for; a key asked for again, or out of order, is computed in the caller."""
-
-    def __init__(self, compute: Callable, keys: list, depth: int) -> None:
-        self.compute, self.keys, self.depth = compute, keys, depth
-        self.next = 0
-        self.pending: dict = {}
-        self.pool = ThreadPoolExecutor(1, thread_name_prefix="arm-ahead")
-
-    def get(self, key):
-        while self.next < len(self.keys) and len(self.pending) < self.depth:
-            self.pending[self.keys[self.next]] = self.pool.submit(self.compute, self.keys[self.next])
-            self.next += 1
-        future = self.pending.pop(key, None)
-        return self.compute(key) if future is None else future.result()
-
-    def close(self) -> None:
-        self.pool.shutdown(cancel_futures=True)
-
-
 def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: float, depth_trunc: float) -> ArmSegmenter:
     """Build the configured backend for this store (learning the appearance model when that is the backend)."""
     if params.backend == "onnx":
@@ -558,7 +536,7 @@ def make_segmenter(store: ScanStore, params: ArmParams, static_end: int, rho: fl
         points = world_points(depth[f], store.K, poses[f], depth_trunc)
         return points, occluders(points, poses[f][:3, 3], grid, rho)
 
-    ahead = _Ahead(in_front_of, list(dict.fromkeys(wanted)), IN_FRONT_AHEAD)
+    ahead = ComputedAhead(in_front_of, list(dict.fromkeys(wanted)), IN_FRONT_AHEAD, "arm-ahead")
 
     def occluding(f: int) -> tuple[np.ndarray, np.ndarray]:
         if f not in in_front:

@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 
 from prefect import task
 
-from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, float16_threshold, map_chunks_in_processes, to_float32, writing_step
+from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, float16_threshold, frame_chunks, map_chunks_in_processes, to_float32, writing_step
 from pickscan_tasks.config import CandidateParams, MovingParams
 from pickscan_tasks.initial_cloud import world_points
 from pickscan_tasks.kernels import blob_boxes_into, edge_neighbours_into, grow_blob_inplace, label_blobs_into, plane_and_edges_into
@@ -38,6 +38,10 @@ from pickscan_tasks.progress import frame_progress
 from storage.store import ScanStore
 
 __all__ = ["BlobChoice", "Candidate", "candidate_mask", "candidates_chunk", "candidates_task", "choose_blob", "fingertip_mask", "fingertip_static_distance", "on_plane", "split_blobs"]
+
+#: Store chunks a worker of the candidates step takes at a time (:func:`candidates_chunk`): enough to open the
+#: store once for 256 frames, few enough that two workers stay balanced (21 calls on a 5300-frame scan).
+CANDIDATE_CHUNKS_PER_CALL = 8
 
 #: Tolerance on the band's row cutoff, so that ``0.1 * 30 = 3.0000000000000004`` does not add a row and
 #: ``2.9999999999999996`` does not lose one.
@@ -337,30 +341,38 @@ def fingertip_static_distance(distance: np.ndarray, fingertips: np.ndarray) -> f
 
 
 def candidates_chunk(store_path: str, a: int, b: int, params: CandidateParams, moving: MovingParams) -> tuple[np.ndarray, np.ndarray]:
-    """Frames [a, b) of the candidates step: their masks written into ``candidates/mask`` of the store at
-    ``store_path`` (created beforehand), their two signals returned.
+    """Frames [a, b) of the candidates step, chunk-aligned (several chunks of the store): their masks written
+    into ``candidates/mask`` of the store at ``store_path`` (created beforehand), a chunk at a time, their two
+    signals returned.
+
+    The store and its arrays are opened once for all the chunks: opened per chunk of 32 frames, opening and
+    reading their metadata took a fifth of the step's time (paper-1 s0: 2.4-2.8 against 1.9-2.0 ms a frame).
 
     Returns:
         ``(d_object, d_static)``, (b - a,) float64 metres each (NaN for frames without an arm).
     """
     store = ScanStore.open(Path(store_path))
-    poses = np.asarray(store.root["poses"]["refined"][a:b])
     plane = store.root["initial_cloud"].attrs.get("table_plane")
     table = None if plane is None else np.asarray(plane)
-    dist_chunk, arm_chunk, depth_chunk = (np.asarray(x[a:b]) for x in (store.root["moving"]["distance"], store.root["arm"]["mask"], store.input["depth"]))
+    poses_array, distance, arm, depth = store.root["poses"]["refined"], store.root["moving"]["distance"], store.root["arm"]["mask"], store.input["depth"]
+    masks, K = store.root["candidates"]["mask"], store.K
     # float16 distances compared in float32 with rho rounded to float16: what numpy's float16 comparison gives
-    dist_chunk, rho = to_float32(dist_chunk), float16_threshold(moving.rho_m)
-    out = np.zeros(dist_chunk.shape, bool)
+    rho = float16_threshold(moving.rho_m)
+    poses = np.asarray(poses_array[a:b])
     d_object, d_static = np.full(b - a, np.nan), np.full(b - a, np.nan)
-    for i in range(b - a):
-        if not arm_chunk[i].any():
-            continue  # no hand, no interaction: the reference's "largest blob" fallback only adds noise
-        points = world_points(depth_chunk[i], store.K, poses[i], moving.depth_trunc_m)
-        with np.errstate(invalid="ignore"):
-            is_moving = dist_chunk[i] >= rho
-        out[i], d_object[i] = candidate_mask(is_moving, arm_chunk[i], points, params, table)
-        d_static[i] = fingertip_static_distance(dist_chunk[i], fingertip_mask(arm_chunk[i], params.fingertip_band))
-    store.root["candidates"]["mask"][a:b] = out
+    for start, stop in frame_chunks(store, a, b):
+        dist_chunk, arm_chunk, depth_chunk = to_float32(np.asarray(distance[start:stop])), np.asarray(arm[start:stop]), np.asarray(depth[start:stop])
+        out = np.zeros(dist_chunk.shape, bool)
+        for i in range(stop - start):
+            if not arm_chunk[i].any():
+                continue  # no hand, no interaction: the reference's "largest blob" fallback only adds noise
+            f = start + i - a
+            points = world_points(depth_chunk[i], K, poses[f], moving.depth_trunc_m)
+            with np.errstate(invalid="ignore"):
+                is_moving = dist_chunk[i] >= rho
+            out[i], d_object[f] = candidate_mask(is_moving, arm_chunk[i], points, params, table)
+            d_static[f] = fingertip_static_distance(dist_chunk[i], fingertip_mask(arm_chunk[i], params.fingertip_band))
+        masks[start:stop] = out
     return d_object, d_static
 
 
@@ -370,7 +382,7 @@ def candidates_task(arm_ref: StoreRef, moving_ref: StoreRef, params: CandidatePa
     with writing_step(arm_ref.store, "candidates", params.model_dump(mode="json"), fingerprint) as (store, group, attrs):
         store.create_frame_array(group, "mask", "bool", store.frame_size, fill_value=False)
         with frame_progress("candidates", store.num_frames) as advance:
-            done = map_chunks_in_processes(store, candidates_chunk, params, moving, progress=advance)
+            done = map_chunks_in_processes(store, candidates_chunk, params, moving, progress=advance, chunks_per_call=CANDIDATE_CHUNKS_PER_CALL)
         group.create_array("d_object", data=np.concatenate([d for d, _ in done.results]))
         group.create_array("d_static", data=np.concatenate([d for _, d in done.results]))
         attrs["worker_cpu_s"] = done.cpu_s

@@ -7,7 +7,7 @@ import functools
 import multiprocessing
 import multiprocessing.forkserver
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from contextlib import contextmanager
 from pathlib import Path
@@ -212,8 +212,9 @@ def _timed_call(work, *args):
     return result, time.process_time() - started
 
 
-def map_chunks_in_processes(store: ScanStore, work, *args, progress=None, workers: int | None = None) -> ChunkResults:
-    """``work(store_path, a, b, *args)`` for every chunk-aligned frame range, in worker processes.
+def map_chunks_in_processes(store: ScanStore, work, *args, progress=None, workers: int | None = None, chunks_per_call: int = 1) -> ChunkResults:
+    """``work(store_path, a, b, *args)`` for every chunk-aligned frame range of ``chunks_per_call`` chunks (the
+    last range may hold fewer), in worker processes.
 
     For steps whose per-frame work holds the GIL (many small numpy and scipy calls a frame), where threads help
     little: paper-1 s0's candidates step alone took 14.7 / 11.3 s on two threads and 9.9 / 9.3 s in two
@@ -226,10 +227,12 @@ def map_chunks_in_processes(store: ScanStore, work, *args, progress=None, worker
     Args:
         progress: called with the number of frames of each range as it completes.
         workers: processes (default one per core).
+        chunks_per_call: store chunks per call of ``work``.
     """
     from storage.capture import default_workers
 
-    ranges = list(frame_chunks(store))
+    chunks = list(frame_chunks(store))
+    ranges = [(group[0][0], group[-1][1]) for group in (chunks[k : k + chunks_per_call] for k in range(0, len(chunks), chunks_per_call))]
     workers = workers or default_workers()
     path = str(store.path)
     if workers == 1 or len(ranges) < 2:
@@ -285,6 +288,33 @@ def run_in_worker_process(work, *args):
         return work(*args)
     with ProcessPoolExecutor(1, mp_context=_worker_context(work)) as pool:
         return pool.submit(work, *args).result()
+
+
+class ComputedAhead:
+    """``compute(key)`` for ``keys`` asked for in about that order, computed on a helper thread up to ``depth``
+    keys ahead of the last one asked for; a key asked for again, or out of order, is computed in the caller.
+
+    For a serial loop whose per-item preparation (reading, back-projecting) needs nothing from the loop: the
+    two overlap, the loop's own order and arithmetic are unchanged, and at most ``depth`` prepared items wait
+    in memory. ``compute`` runs on the helper thread only (bar the out-of-order keys), so a reader it uses
+    needs no lock.
+    """
+
+    def __init__(self, compute: Callable, keys: list, depth: int, name: str) -> None:
+        self.compute, self.keys, self.depth = compute, keys, depth
+        self.next = 0
+        self.pending: dict = {}
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix=name)
+
+    def get(self, key):
+        while self.next < len(self.keys) and len(self.pending) < self.depth:
+            self.pending[self.keys[self.next]] = self.pool.submit(self.compute, self.keys[self.next])
+            self.next += 1
+        future = self.pending.pop(key, None)
+        return self.compute(key) if future is None else future.result()
+
+    def close(self) -> None:
+        self.pool.shutdown(cancel_futures=True)
 
 
 class FramesInOrder:

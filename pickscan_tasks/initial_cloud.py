@@ -15,7 +15,7 @@ import numpy as np
 from prefect import task
 from scipy.spatial import cKDTree
 
-from pickscan_tasks.common import CAMERA_GROUP, STEP_CACHE_POLICY, FramesInOrder, StoreRef, camera_poses, writing_step
+from pickscan_tasks.common import CAMERA_GROUP, STEP_CACHE_POLICY, ComputedAhead, FramesInOrder, StoreRef, camera_poses, writing_step
 from pickscan_tasks.config import InitialCloudParams
 from pickscan_tasks.kernels import EMPTY_KEY, VOXEL_COLUMNS, VOXEL_KEY, VOXEL_POINTS, VOXEL_SUM_X, VOXEL_VIEWS, back_project_into, rehash_voxels_into, trilinear_distance_into, voxel_frame_into
 from storage.capture import default_workers
@@ -157,6 +157,9 @@ class DistanceGrid:
         return out
 
 
+#: Frames :func:`fuse_static_cloud`'s helper thread prepares ahead of the fusion (4 MB of points each at 192x256).
+FUSE_AHEAD = 4
+
 #: World up of the camera poses (gravity-aligned worlds are y up, like ARKit's).
 WORLD_UP = np.array([0.0, 1.0, 0.0])
 
@@ -207,16 +210,29 @@ def dominant_plane(points: np.ndarray, tolerance: float, up: np.ndarray = WORLD_
 def fuse_static_cloud(read_depth, poses: np.ndarray, K: np.ndarray, stop: int, fps: float, params: InitialCloudParams, confidence=None) -> np.ndarray:
     """Fuse frames [0, stop) at the configured rate into the initial cloud, (N,3) float32 world points.
 
+    A helper thread reads and back-projects the frames up to :data:`FUSE_AHEAD` ahead of the fusion, which
+    adds them in frame order on this thread (one writer, the same cloud to the bit): reading and
+    back-projecting were half of the fusion's time (paper-3 s0: 0.58 + 0.42 s against 0.88 s of adding).
+
     Args:
         read_depth: ``read_depth(i)`` -> (h,w) depth of frame i.
         confidence: optional ``confidence(i)`` -> (h,w) uint8; pixels below ``min_confidence`` are skipped.
     """
-    acc = VoxelAccumulator(params.voxel_m)
-    for f in range(0, stop, params.frame_stride(fps)):
+
+    def frame_points(f: int) -> np.ndarray:
         depth = read_depth(f)
         if confidence is not None:
             depth = np.where(confidence(f) >= params.min_confidence, depth, np.nan)
-        acc.add_frame(world_points(depth, K, poses[f], params.depth_trunc_m))
+        return world_points(depth, K, poses[f], params.depth_trunc_m)
+
+    frames = list(range(0, stop, params.frame_stride(fps)))
+    acc = VoxelAccumulator(params.voxel_m)
+    ahead = ComputedAhead(frame_points, frames, FUSE_AHEAD, "fuse-ahead")
+    try:
+        for f in frames:
+            acc.add_frame(ahead.get(f))
+    finally:
+        ahead.close()
     return acc.cloud(params.min_views)
 
 

@@ -116,6 +116,11 @@ def test_chunks_in_processes_return_in_range_order_from_other_processes(tmp_path
     assert {r[2] for r in here.results} == {os.getpid()}
     with pytest.raises(ValueError, match="frames 4-8 refused"):
         common.map_chunks_in_processes(store, _chunk_report, -1, workers=2)
+    # two chunks a call: ranges of whole chunks, the last one shorter
+    store5 = SimpleNamespace(path=tmp_path / "s.zarr", num_frames=18, frame_ranges=lambda: [(0, 4), (4, 8), (8, 12), (12, 16), (16, 18)])
+    seen = []
+    pairs = common.map_chunks_in_processes(store5, _chunk_report, 1, progress=seen.append, workers=2, chunks_per_call=2)
+    assert [r[:2] for r in pairs.results] == [(0, 8), (8, 16), (16, 18)] and sorted(seen) == [2, 8, 8]
 
 
 def test_run_in_worker_process_returns_from_another_process_and_raises_its_errors():
