@@ -268,8 +268,8 @@ def _worker_context(*functions) -> multiprocessing.context.BaseContext:
 def start_worker_server(*functions) -> None:
     """Start the server that :func:`map_chunks_in_processes` and :func:`run_in_worker_process` fork their
     workers from, without waiting for it: it imports the modules of ``functions`` and loads the compiled
-    kernels (2-3 s of CPU on two cores, most of it Prefect's and SciPy's imports) while the steps before run, instead of when the first
-    step that needs it begins. Nothing to do with a single core."""
+    kernels (2-3 s of CPU on two cores, most of it Prefect's and SciPy's imports) while the steps before run,
+    instead of when the first step that needs it begins. Nothing to do with a single core."""
     from storage.capture import default_workers
 
     if default_workers() > 1:
