@@ -651,7 +651,7 @@ class ReconstructionParams(Section):
 
     min_fitness: float = Field(0.5, ge=0, le=1)
     """A frame whose ICP matches less than this fraction of its points to the model mostly shows a side the
-    model lacks: it keeps the tracker's pose (corrected by the last registration) and is fused with it."""
+    model lacks: it keeps the tracker's own pose and is fused with it."""
 
     max_correction_deg: float = Field(5.0, gt=0)
     """A registration that turns the object more than this from the tracker's pose is rejected (the frame keeps
