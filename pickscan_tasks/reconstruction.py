@@ -211,7 +211,7 @@ class Track:
         T_oc: (n,4,4) camera-to-object per tracked frame.
         ok: (n,) bool, the frame has a pose and is fused.
         registered: (n,) bool, its pose comes from registration to the model (fitness at least ``min_fitness``);
-            the other fused frames keep the corrected tracker pose.
+            the other fused frames keep the tracker's own pose.
         keyframes: positions (into ``frames``) of the keyframes.
         keyframe_clouds: camera-frame tensor clouds (with normals) of the keyframes.
     """
