@@ -661,6 +661,12 @@ class ReconstructionParams(Section):
     max_correction_m: float = Field(0.01, gt=0)
     """Likewise for the object origin's shift from the tracker's pose (the tracker is within about a centimetre)."""
 
+    hold_rest_poses: bool = True
+    """Give every stretch of tracked frames where the tracker holds the object still one pose, the mean of
+    its registrations (:func:`pickscan_tasks.reconstruction.hold_resting_poses`), instead of each frame its own
+    ICP result: one frame's registration of a small object is off by degrees, and resting frames are most of a
+    video."""
+
     model_voxel_m: float = Field(0.003, gt=0)
     """Voxel of the tracking model (the registered keyframe points) and of the frames' points registered to it."""
 

@@ -6,6 +6,8 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
+from storage.geometry import nearest_rotation
+
 
 def temporal_iou(a: tuple[int, int], b: tuple[int, int]) -> float:
     """IoU of two inclusive frame intervals ``(first, last)``."""
@@ -197,12 +199,6 @@ def object_pose_errors(poses: np.ndarray, true_mesh_poses: np.ndarray, alignment
     if known.any():
         dt[known], dr[known] = trajectory_errors(poses[known], truth[known])
     return dt, dr
-
-
-def nearest_rotation(M: np.ndarray) -> np.ndarray:
-    """The rotation nearest (Frobenius) to a (3,3) matrix; for a sum of rotations, their chordal mean."""
-    U, _, Vt = np.linalg.svd(M)
-    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
 
 
 def fit_object_alignment(poses: np.ndarray, true_mesh_poses: np.ndarray) -> np.ndarray:

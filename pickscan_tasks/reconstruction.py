@@ -25,7 +25,7 @@ from prefect import task
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
 from pickscan_tasks.config import ReconstructionParams
 from storage.errors import ScanInputError
-from storage.geometry import invert_rigid, unit_rays
+from storage.geometry import invert_rigid, mean_rigid, unit_rays
 from storage.store import ScanStore
 
 
@@ -402,6 +402,39 @@ def propagate_keyframe_corrections(track: Track, keyframe_T_oc: np.ndarray) -> n
     return out
 
 
+def hold_resting_poses(frames: np.ndarray, T_oc: np.ndarray, registered: np.ndarray, T_wc: np.ndarray, T_wo: np.ndarray) -> np.ndarray:
+    """(n,4,4) camera-to-object of the tracked ``frames`` with one object pose for every stretch at rest.
+
+    A stretch at rest is a run of tracked frames, consecutive in frame order, whose tracker poses are the same
+    (the tracker holds the pose of an object at rest; so does the ground truth). The object does not move
+    there, so it gets one object-to-world pose: the mean (:func:`mean_rigid`) of ``T_wc @ T_oc^-1`` over the
+    stretch's registered frames, and every frame of the stretch the camera-to-object pose that puts the object
+    there. Why: one frame's ICP against the model turns a small object by 1.5-16 degrees even against its true
+    mesh from its true pose (measured on paper-1 s0's mug: the depth's millimetre noise over a few hundred points
+    of one side), and the resting frames are most of a video, each taking the correction of its nearest tracked
+    frame; averaging a stretch's registrations removes that noise where the object is known to be still.
+    Stretches without a registered frame, and frames the tracker moves, are returned unchanged.
+
+    Args:
+        frames: (n,) frame index of each tracked position; T_oc: (n,4,4) camera-to-object, NaN where untracked.
+        registered: (n,) bool, the pose came from registration to the model.
+        T_wc: (T,4,4) camera-to-world; T_wo: (T,4,4) the tracker's object-to-world, NaN where unknown.
+    """
+    out = T_oc.copy()
+    frames = np.asarray(frames, int)
+    tracked = np.flatnonzero(np.isfinite(T_oc).all(axis=(1, 2)) & np.isfinite(T_wo[frames]).all(axis=(1, 2)))
+    order = tracked[np.argsort(frames[tracked], kind="stable")]
+    held = T_wo[frames[order]]
+    moved = np.flatnonzero(np.abs(held[1:] - held[:-1]).max(axis=(1, 2)) > 1e-6) + 1
+    for stretch in np.split(order, moved):
+        measured = stretch[registered[stretch]]
+        if len(stretch) < 2 or not len(measured):
+            continue
+        at_rest = mean_rigid(T_wc[frames[measured]] @ invert_rigid(T_oc[measured]))
+        out[stretch] = invert_rigid(at_rest) @ T_wc[frames[stretch]]
+    return out
+
+
 # ---------------------------------------------------------------------------------------------- fusion
 def new_volume(params: ReconstructionParams):
     """An empty TSDF (Open3D tensor ``VoxelBlockGrid``: tsdf, weight, colour) with ``voxel_m`` voxels."""
@@ -523,6 +556,8 @@ def reconstruct_object(read: Callable[[int], FrameData], K: np.ndarray, span: tu
         edges = keyframe_edges(track.T_oc[kf], track.keyframe_clouds, tracker_T_oc, params)
         optimised = optimise_pose_graph(track.T_oc[kf], edges, 0, params.icp_max_correspondence_m)
         T_oc = propagate_keyframe_corrections(track, optimised)
+    if params.hold_rest_poses:
+        T_oc = hold_resting_poses(track.frames, T_oc, track.ok & track.registered, T_wc, T_wo)
     graph_s = time.perf_counter() - started - tracked_s
     fused = np.flatnonzero(track.ok)
     vbg = fuse_tsdf([int(track.frames[i]) for i in fused], read, T_oc[fused], K, params)

@@ -173,3 +173,19 @@ def invert_rigid(poses: np.ndarray) -> np.ndarray:
     out[..., :3, 3] = -np.einsum("...ij,...j->...i", rot_t, poses[..., :3, 3])
     out[..., 3, 3] = 1.0
     return out
+
+
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest (Frobenius) to a (3,3) matrix; for a sum of rotations, their chordal mean."""
+    U, _, Vt = np.linalg.svd(M)
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def mean_rigid(poses: np.ndarray) -> np.ndarray:
+    """(4,4) mean of rigid transforms (n,4,4), n >= 1: the chordal mean of the rotations and the mean of the
+    translations (the least-squares rigid transform nearest to all of them in the Frobenius sense)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    out = np.eye(4)
+    out[:3, :3] = nearest_rotation(poses[:, :3, :3].sum(axis=0))
+    out[:3, 3] = poses[:, :3, 3].mean(axis=0)
+    return out

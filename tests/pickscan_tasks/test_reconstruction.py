@@ -12,6 +12,7 @@ from pickscan_tasks.reconstruction import (
     FrameData,
     PoseEdge,
     fusable_mask,
+    hold_resting_poses,
     loop_candidates,
     optimise_pose_graph,
     propagate_keyframe_corrections,
@@ -264,3 +265,39 @@ def test_registration_with_nothing_within_reach_fails_without_raising(method):
     T, fitness, rmse = register(clouds[0], clouds[1], np.eye(4), ReconstructionParams(icp_method=method))
     assert fitness == 0.0 and rmse == 0.0
     np.testing.assert_allclose(T, np.eye(4))  # the start is kept
+
+
+def test_a_stretch_at_rest_takes_the_mean_of_its_registrations():
+    # Frames 10, 11, 12 (tracked in the order 12, 10, 11) rest: the tracker holds one pose. Their registrations
+    # put the object turned +2, -2 and (unregistered) +5 degrees about z; all three get the mean, 0 degrees.
+    # Frames 20 and 21 move (the tracker's pose changes): they keep their own poses.
+    T_wc = np.stack([np.eye(4)] * 30)
+    T_wc[:, 2, 3] = -0.5  # the camera 0.5 m behind the world origin
+    T_wo = np.full((30, 4, 4), np.nan)
+    T_wo[10:13] = np.eye(4)
+    T_wo[20], T_wo[21] = turn_z(1.0), turn_z(3.0)
+    frames = np.array([12, 10, 11, 20, 21])
+    object_turns = [2.0, -2.0, 5.0, 1.5, 2.5]
+    T_oc = np.stack([invert_rigid(turn_z(a)) @ T_wc[f] for a, f in zip(object_turns, frames)])
+    registered = np.array([True, True, False, True, True])
+    held = hold_resting_poses(frames, T_oc, registered, T_wc, T_wo)
+    for n in range(3):
+        np.testing.assert_allclose(T_wc[frames[n]] @ invert_rigid(held[n]), np.eye(4), atol=1e-12)
+    np.testing.assert_array_equal(held[3:], T_oc[3:])
+
+
+def test_a_stretch_at_rest_without_a_registration_keeps_its_poses():
+    T_wc = np.stack([np.eye(4)] * 5)
+    T_wo = np.stack([np.eye(4)] * 5)
+    frames = np.array([1, 2, 3])
+    T_oc = np.stack([invert_rigid(turn_z(a)) for a in (1.0, 2.0, 3.0)])
+    T_oc[1] = np.nan  # a lost frame is no member
+    held = hold_resting_poses(frames, T_oc, np.zeros(3, bool), T_wc, T_wo)
+    np.testing.assert_array_equal(held, T_oc)
+
+
+def turn_z(deg: float) -> np.ndarray:
+    """(4,4) turn about z by ``deg`` degrees."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("z", deg, degrees=True).as_matrix()
+    return T

@@ -7,6 +7,8 @@ from storage.geometry import (
     OPENGL_TO_OPENCV_CAMERA,
     backproject_depth,
     invert_rigid,
+    mean_rigid,
+    nearest_rotation,
     poses_from_quaternions,
     project_points,
     quaternions_from_poses,
@@ -93,3 +95,28 @@ def test_backproject_then_project_is_identity():
     np.testing.assert_allclose(pts[127, 95], [-0.5 * 2.0 / 200.0, -0.5 * 2.0 / 210.0, 2.0], rtol=1e-6)
     uv = project_points(K, np.eye(4), pts[10, 20][None])
     np.testing.assert_allclose(uv, [[20.0, 10.0]], atol=1e-4)
+
+
+def _turn_z(deg: float, t=(0.0, 0.0, 0.0)) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[:3, 3] = t
+    return T
+
+
+def test_nearest_rotation_of_a_scaled_rotation_is_the_rotation():
+    R = _turn_z(30.0)[:3, :3]
+    np.testing.assert_allclose(nearest_rotation(2.5 * R), R, atol=1e-12)
+
+
+def test_mean_rigid_of_opposite_turns_is_no_turn_and_averages_the_translations():
+    mean = mean_rigid(np.stack([_turn_z(10.0, (0.01, 0.0, 0.0)), _turn_z(-10.0, (0.03, 0.02, 0.0))]))
+    np.testing.assert_allclose(mean[:3, :3], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(mean[:3, 3], [0.02, 0.01, 0.0], atol=1e-12)
+    np.testing.assert_allclose(mean[3], [0, 0, 0, 1])
+
+
+def test_mean_rigid_of_one_pose_is_that_pose():
+    T = _turn_z(37.0, (0.1, -0.2, 0.3))
+    np.testing.assert_allclose(mean_rigid(T[None]), T, atol=1e-12)
