@@ -698,9 +698,12 @@ class ReconstructionParams(Section):
     """Holes of the mesh smaller than this are closed (Open3D ``fill_holes``): sharp corners and edges seen by
     few frames stay below the weight threshold and leave pinholes; larger holes are parts never seen."""
 
-    min_component_fraction: float = Field(0.0, ge=0, le=1)
+    min_component_fraction: float = Field(0.05, ge=0, le=1)
     """Mesh cleanup keeps the largest connected component and also any other with at least this fraction of
-    its triangles (0: largest only, so table and hand fragments go)."""
+    the triangles (0: largest only). Table and hand fragments that slip through the masks are small pieces;
+    a thin shell seen from both sides (a bowl's inner and outer wall, 3 mm apart, within the TSDF's truncation)
+    falls apart into large ones: keeping only the largest lost half of paper-2 s1's bowl (chamfer 1.31 against
+    0.56 cm at 0.05)."""
 
 
 class PickScanConfig(Section):

@@ -478,9 +478,9 @@ def fuse_tsdf(frames: list[int], read: Callable[[int], FrameData], T_oc: np.ndar
 
 
 def extract_clean_mesh(vbg, params: ReconstructionParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Marching cubes at ``weight_threshold``; then only the largest connected component (and any other with at
-    least ``min_component_fraction`` of the triangles) is kept, since fragments of table or hand that slipped
-    through the masks are separate components; then holes smaller than ``hole_size_m`` are closed (sharp
+    """Marching cubes at ``weight_threshold``; then the largest connected component and any other with at least
+    ``min_component_fraction`` of the triangles are kept, since fragments of table or hand that slipped
+    through the masks are small separate components; then holes smaller than ``hole_size_m`` are closed (sharp
     corners seen by few frames leave pinholes below the weight threshold).
 
     Returns:
