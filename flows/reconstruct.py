@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from prefect import flow, unmapped
+import numpy as np
+from prefect import flow
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from pickscan_tasks.common import StoreRef, step_fingerprint
@@ -92,26 +93,37 @@ def _is_exported(store: ScanStore, run_dir: Path, object_id: str, fingerprint: s
     return store.step_is_complete(f"{BUNDLESDF_GROUP}/{object_id}", fingerprint) and (run_dir / "objects" / object_id / "bundlesdf" / "cam_K.txt").is_file()
 
 
+def expected_work(store: ScanStore, record: dict) -> int:
+    """Relative cost of reconstructing an object: the frames of its span times its mask's pixels in its best
+    frame (ICP's work grows with both: paper-1 s0's foam brick spans as many frames as its mug, 1134 against
+    1064, but shows a fifth of the mug's pixels in its best frame and took a third of its time)."""
+    mask = store.root["objects"][str(record["id"])]["mask"][int(record["best_frame"])]
+    return (int(record["end"]) - int(record["start"]) + 1) * int(np.count_nonzero(mask))
+
+
 @flow(name="reconstruct-objects", flow_run_name="reconstruct {object_ids}")
 def reconstruct_flow(objects_ref: StoreRef, run_dir: str, object_ids: list[str], stale: list[str], stale_exports: list[str], params: ReconstructionParams = ReconstructionParams()) -> list[StoreRef]:
-    """Map :func:`reconstruct_object_task` and :func:`export_bundlesdf_task` over ``object_ids`` (the task runner
-    is set by the caller); the ``stale`` reconstructions (see :func:`_is_current`) and ``stale_exports`` (see
-    :func:`_is_exported`) refresh their cache. Every reconstruction is submitted before any export, so the
-    longer tasks start first and the exports fill the workers' gaps."""
-    def mapped(task, stale_ids: list[str], fingerprint, *unmapped_args) -> dict[str, object]:
-        futures = {}  # pydantic models iterate over their fields: everything but the ids is unmapped
-        for refresh in (True, False):
-            ids = [i for i in object_ids if (i in stale_ids) == refresh]
-            if ids:
-                submitted = task.with_options(refresh_cache=refresh).map(unmapped(objects_ref), ids, unmapped(run_dir), *map(unmapped, unmapped_args), [fingerprint(i) for i in ids])
-                futures.update(zip(ids, submitted))
-        return futures
+    """Submit :func:`reconstruct_object_task` and :func:`export_bundlesdf_task` for ``object_ids`` (the task
+    runner is set by the caller); the ``stale`` reconstructions (see :func:`_is_current`) and ``stale_exports``
+    (see :func:`_is_exported`) refresh their cache.
 
-    reconstructions = mapped(reconstruct_object_task, stale, lambda i: object_fingerprint(objects_ref, i, run_dir, params), params)
-    exports = mapped(export_bundlesdf_task, stale_exports, lambda i: bundlesdf_fingerprint(objects_ref, i, run_dir))
-    for future in exports.values():
+    Longest first: every reconstruction before any export, each kind in the order of ``object_ids`` (the
+    caller's most work first, :func:`expected_work`), so that the last task to start is a short one (on two workers, three unequal
+    objects submitted shortest first left the longest reconstruction running alone at the end). A thread pool
+    starts tasks in submission order; a Dask scheduler by priority, which is set to the same order (it does not
+    keep the submission order of tasks without dependencies).
+    """
+    import dask
+
+    submissions = [(reconstruct_object_task, i, i in stale, object_fingerprint(objects_ref, i, run_dir, params), (params,)) for i in object_ids]
+    submissions += [(export_bundlesdf_task, i, i in stale_exports, bundlesdf_fingerprint(objects_ref, i, run_dir), ()) for i in object_ids]
+    futures = []
+    for rank, (task, object_id, refresh, fingerprint, extra) in enumerate(submissions):
+        with dask.annotate(priority=len(submissions) - rank):
+            futures.append(task.with_options(refresh_cache=refresh).submit(objects_ref, object_id, run_dir, *extra, fingerprint))
+    for future in futures[len(object_ids) :]:
         future.result()
-    return [reconstructions[i].result() for i in object_ids]
+    return [future.result() for future in futures[: len(object_ids)]]
 
 
 def reconstruct_objects(
@@ -158,7 +170,9 @@ def reconstruct_objects(
     recomputed = [i for i in object_ids if not _is_current(store, Path(run_dir), i, object_fingerprint(objects_ref, i, str(run_dir), params))]
     stale_exports = [i for i in object_ids if not _is_exported(store, Path(run_dir), i, bundlesdf_fingerprint(objects_ref, i, str(run_dir)))]
     task_runner = make_task_runner(runner, dask_address, workers)
-    refs = reconstruct_flow.with_options(task_runner=task_runner)(objects_ref, str(run_dir), list(object_ids), recomputed, stale_exports, params)
+    by_id = {str(r["id"]): r for r in records}
+    longest_first = sorted(object_ids, key=lambda i: -expected_work(store, by_id[i]))  # stable on ties
+    refs = dict(zip(longest_first, reconstruct_flow.with_options(task_runner=task_runner)(objects_ref, str(run_dir), longest_first, recomputed, stale_exports, params)))
     group.attrs.update({"objects": list(object_ids), "recomputed": recomputed, "exported": stale_exports, "runner": runner})
     group.attrs["complete"] = True
-    return refs
+    return [refs[i] for i in object_ids]

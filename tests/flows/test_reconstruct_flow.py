@@ -140,3 +140,15 @@ def test_run_rejects_bad_runner_options(tiny_run):
     with pytest.raises(ScanInputError, match="needs --runner dask"):
         check_runner_options("threads", "tcp://localhost:1")
     check_runner_options("dask", "tcp://localhost:1")
+
+
+def test_expected_work_is_span_frames_times_best_frame_pixels():
+    from types import SimpleNamespace
+
+    from flows.reconstruct import expected_work
+
+    mask = np.zeros((5, 4, 6), bool)
+    mask[3, 1:3, 2:5] = True  # 2 x 3 pixels in the best frame, 3
+    mask[0] = True  # other frames do not count
+    store = SimpleNamespace(root={"objects": {"7": {"mask": mask}}})
+    assert expected_work(store, {"id": 7, "start": 10, "end": 19, "best_frame": 3}) == 10 * 6
