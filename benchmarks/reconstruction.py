@@ -130,9 +130,9 @@ def speedup(store_path: Path, object_ids: list[str], params: ReconstructionParam
 
     The running cluster is started just before its own timing and closed after it: an idle cluster's workers
     and scheduler keep part of a core busy, which slowed the other configurations' timings."""
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
-    from flows.reconstruct import local_cluster_kwargs, reconstruct_objects
+    from flows.reconstruct import local_cluster_kwargs, reconstruct_objects, start_local_cluster
 
     times: dict[str, list[float]] = {"sequential": [], "threads x2": [], "dask x2": [], "dask x2 running": []}
     for _ in range(repeats):
@@ -142,7 +142,7 @@ def speedup(store_path: Path, object_ids: list[str], params: ReconstructionParam
             with contextlib.ExitStack() as running:
                 address = None
                 if name == "dask x2 running":
-                    cluster = running.enter_context(LocalCluster(**local_cluster_kwargs(2)))
+                    cluster = running.enter_context(start_local_cluster(**local_cluster_kwargs(2)))
                     running.enter_context(Client(cluster)).run(__import__, "pickscan_tasks.reconstruction")
                     address = cluster.scheduler_address
                 started = time.perf_counter()

@@ -46,7 +46,40 @@ def make_task_runner(runner: str = "threads", dask_address: str | None = None, w
 
     if dask_address:
         return DaskTaskRunner(address=dask_address)
-    return DaskTaskRunner(cluster_class="distributed.LocalCluster", cluster_kwargs=local_cluster_kwargs(workers))
+    return DaskTaskRunner(cluster_class=start_local_cluster, cluster_kwargs=local_cluster_kwargs(workers))
+
+
+def start_local_cluster(**cluster_kwargs):
+    """A ``distributed.LocalCluster`` (``cluster_kwargs`` as :func:`local_cluster_kwargs` gives them) whose
+    workers run with two of Dask's defaults changed (:data:`LOCAL_WORKER_CONFIG`).
+
+    The nannies read both settings when the cluster starts its workers, which happens inside this call; a
+    worker that a nanny restarts later gets them too (the nanny keeps the configuration it was made with)."""
+    import dask
+    from distributed import LocalCluster
+
+    with dask.config.set(LOCAL_WORKER_CONFIG):
+        return LocalCluster(**cluster_kwargs)
+
+
+#: Dask settings for the workers of :func:`start_local_cluster`, measured on paper-1 s0's three objects on a
+#: running two-worker cluster (2026-12-22, ``benchmarks/reconstruction.py`` and one-object runs):
+#:
+#: * ``MALLOC_TRIM_THRESHOLD_`` unset. The nanny sets it to 65536 in every worker it spawns, to hand freed
+#:   memory back to the system sooner; any trim threshold also switches off glibc's adaptive mmap threshold, so
+#:   every array above 128 KiB is mapped afresh and its pages faulted in again. One object in one process:
+#:   1.83 million page faults instead of 0.31, 7.6-8.6 instead of 3.2-3.8 s in the kernel, 22.5-24.1 instead
+#:   of 17.5-20.3 s.
+#: * The worker's statistical profiler off. It samples the running task's stack every 10 ms on the worker's
+#:   event loop: 1.9 s of each worker's main thread over the stage, which took 51.1 / 52.6 s with it and
+#:   47.2 / 48.7 s without (alternated).
+LOCAL_WORKER_CONFIG = {
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
+}
 
 
 def local_cluster_kwargs(workers: int) -> dict:

@@ -131,6 +131,26 @@ def test_dask_runs_the_objects_on_a_two_worker_local_cluster(prefect_server, tin
     assert (run / "objects" / ref.group.rsplit("/", 1)[1] / "mesh.ply").is_file()
 
 
+def _worker_settings() -> tuple:
+    import os
+
+    import dask
+
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_"), dask.config.get("distributed.worker.profile.enabled"), dask.config.get("distributed.admin.tick.interval")
+
+
+def test_the_local_clusters_workers_keep_glibcs_allocator_and_run_no_profiler(prefect_server):
+    from distributed import Client
+
+    from flows.reconstruct import local_cluster_kwargs, start_local_cluster
+
+    with start_local_cluster(**local_cluster_kwargs(1)) as cluster, Client(cluster) as client:
+        (settings,) = client.run(_worker_settings).values()
+        assert settings == (None, False, "1s")
+        # Dask's own default, which the nanny would otherwise set before spawning the worker
+        assert client.run_on_scheduler(lambda: __import__("dask").config.get("distributed.nanny.pre-spawn-environ")["MALLOC_TRIM_THRESHOLD_"]) == 65536
+
+
 def test_run_rejects_bad_runner_options(tiny_run):
     from flows.reconstruct import check_runner_options
     from storage.errors import ScanInputError
