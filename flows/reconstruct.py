@@ -51,9 +51,9 @@ def make_task_runner(runner: str = "threads", dask_address: str | None = None, w
 
 def start_local_cluster(**cluster_kwargs):
     """A ``distributed.LocalCluster`` (``cluster_kwargs`` as :func:`local_cluster_kwargs` gives them) whose
-    workers run with two of Dask's defaults changed (:data:`LOCAL_WORKER_CONFIG`).
+    workers run with some of Dask's defaults changed (:data:`LOCAL_WORKER_CONFIG`).
 
-    The nannies read both settings when the cluster starts its workers, which happens inside this call; a
+    The nannies read these settings when the cluster starts its workers, which happens inside this call; a
     worker that a nanny restarts later gets them too (the nanny keeps the configuration it was made with)."""
     import dask
     from distributed import LocalCluster
@@ -73,6 +73,10 @@ def start_local_cluster(**cluster_kwargs):
 #: * The worker's statistical profiler off. It samples the running task's stack every 10 ms on the worker's
 #:   event loop: 1.9 s of each worker's main thread over the stage, which took 51.1 / 52.6 s with it and
 #:   47.2 / 48.7 s without (alternated).
+#: * The event loop's tick (20 ms), memory monitor (100 ms) and system monitor (500 ms) less often. Each wake-up
+#:   takes the interpreter lock, for which the task's thread then waits on its way back from OpenCV's PNG
+#:   encoder (three times a frame): two BundleSDF exports side by side on two workers took 11.3 / 14.3 s with
+#:   Dask's intervals and 9.5 / 10.3 s with these (9.5 / 9.5 s in two plain processes).
 LOCAL_WORKER_CONFIG = {
     "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
     "distributed.worker.profile.enabled": False,
@@ -84,10 +88,10 @@ LOCAL_WORKER_CONFIG = {
 
 def local_cluster_kwargs(workers: int) -> dict:
     """Arguments of the ``distributed.LocalCluster`` that ``--runner dask`` starts when given no address."""
-    # One thread per worker process: the work is Open3D and numpy, which gain more from processes than threads;
-    # OpenMP inside each worker is limited to one thread so that two workers do not fight over two cores. The
-    # workers report to this process's Prefect API: without it each would start a temporary server of its own
-    # (seen: two more servers, 30 s each on a loaded machine, and SQLite "database is locked" errors).
+    # One single-threaded worker process per core, so that a crash in native code (Open3D, OpenCV) ends one worker
+    # and not the flow; OpenMP inside each worker is limited to one thread so that two workers do not fight over
+    # two cores. The workers report to this process's Prefect API: without it each would start a temporary server
+    # of its own (seen: two more servers, 30 s each on a loaded machine, and SQLite "database is locked" errors).
     env = {"OMP_NUM_THREADS": "1", "PREFECT_API_URL": prefect_api_url()}
     return {"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None, "env": env}
 
