@@ -140,15 +140,16 @@ def _worker_settings() -> tuple:
 
 
 def test_the_local_clusters_workers_keep_glibcs_allocator_and_run_no_profiler(prefect_server):
+    import dask
     from distributed import Client
 
     from flows.reconstruct import local_cluster_kwargs, start_local_cluster
 
     with start_local_cluster(**local_cluster_kwargs(1)) as cluster, Client(cluster) as client:
         (settings,) = client.run(_worker_settings).values()
-        assert settings == (None, False, "1s")
-        # Dask's own default, which the nanny would otherwise set before spawning the worker
-        assert client.run_on_scheduler(lambda: __import__("dask").config.get("distributed.nanny.pre-spawn-environ")["MALLOC_TRIM_THRESHOLD_"]) == 65536
+    assert settings == (None, False, "1s")
+    # Dask's own default, which the nanny would otherwise set before spawning the worker, is untouched here
+    assert dask.config.get("distributed.nanny.pre-spawn-environ")["MALLOC_TRIM_THRESHOLD_"] == 65536
 
 
 def test_run_rejects_bad_runner_options(tiny_run):
