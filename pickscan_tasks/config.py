@@ -540,6 +540,15 @@ class TrackingParams(Section):
     faces lose most of their depth; brick visible IoU 0.70 / 0.77 / 0.80 at 4 / 8 / 12 px, the mug's
     0.620 / 0.624 / 0.624, no wrong-object frame (the mug and the brick are both dark red)."""
 
+    colour_front_m: float = Field(0.05, gt=0)
+    """The growth never takes pixels more than this many metres nearer than the mask's nearest (its 5th depth
+    percentile), beyond ``colour_front_bleed_px`` of it: what stands in front (paper-1 s0: the red mug
+    carried 50 cm in front of the resting red brick took 36 of the brick's frames)."""
+
+    colour_front_bleed_px: int = Field(3, ge=0)
+    """Within this many pixels of the mask the growth takes object-coloured pixels whatever their depth: at
+    an occluder's edge the depth bleeds over the object's outline."""
+
     colour_min_log_odds: float = Field(0.0)
     """A pixel joins when its colour's log-odds, object vs surroundings, exceed this: more likely the object's
     (twice s0: the visible IoU of the mug 0.46 -> 0.55 and of the brick 0.42 -> 0.66 with 0.5 on masks
@@ -586,11 +595,14 @@ class TrackingParams(Section):
     """The hand's pixels are looked for within this many pixels of the arm mask (square kernel; skin-coloured
     things elsewhere stay)."""
 
-    held_margin_s: float = Field(1.0, ge=0)
-    """Within this many seconds outside the detected interaction, a frame whose resting place is seen
-    through takes the held pieces too: the detected span can start late and end early (twice s0: the mug's
-    started 26 frames late). Further away a hand holding another object of the same colour would be taken
-    (twice s0: the brick and the mug are both dark red)."""
+    held_margin_s: float = Field(10.0, ge=0)
+    """Within this many seconds outside the detected interaction, a frame whose resting place is seen through
+    takes the held pieces too, between the last frame that sees the object in its place before the
+    interaction and the first that sees it in its place after: the detected span can start late and end
+    early, and the object is in the hand until it is put down (paper-1 s0: the brick carried out of view and
+    back for 150 frames after the detected end, interaction IoU 0.792 -> 0.855). Before it left its place,
+    or once it is back, a hand may hold another object of its colour (twice s0: the brick and the mug are
+    both dark red: with no bound at all, 2bdc032 gave 10 wrong-object frames; with these ends, none)."""
 
     nms_stride: int = Field(10, ge=1)
     """Containment is measured on every this-many-th frame (reference: 10)."""

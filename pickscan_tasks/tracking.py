@@ -26,7 +26,8 @@ The object is rigid, the camera poses are known and the object only moves while 
   or the pose is lost), as it is when the silhouette leaves the image. A hand in front gives a partial mask.
 * **boundary**: depth alone misses the outline (mixed depth at the silhouette), the parts close to the table
   and pixels without depth (dark or shiny surfaces); a colour model of the object against its surroundings,
-  learnt at the best frame, adds the object-coloured pixels next to each mask.
+  learnt at the best frame, adds the object-coloured pixels next to each mask, but not those well in front
+  of it (something of the object's colour carried past).
 
 Pure functions and small classes on numpy arrays; the store is read through :class:`VideoSource`.
 Conventions: metres; OpenCV camera axes; poses are 4x4, camera-to-world for the camera and
@@ -404,6 +405,27 @@ def grow_by_colour(mask: np.ndarray, rgb: np.ndarray, excluded: np.ndarray, colo
     # can be a neighbour whose outline the ring traced
     out[box] = grown | (ndimage.binary_fill_holes(m) & ~excluded[box])
     return out
+
+
+def in_front_of(mask: np.ndarray, depth: np.ndarray, margin_m: float, bleed_px: int) -> np.ndarray:
+    """(h,w) bool: pixels farther than ``bleed_px`` from ``mask`` whose depth is more than ``margin_m`` nearer
+    than the mask's nearest (its 5th percentile, a few stray pixels aside): something standing in front of
+    the object, not its outline. The pixels next to the mask are left out: at an occluder's edge the depth
+    bleeds over the object's outline (paper-1 s0: the mustard bottle's pixels beside the mug carried in front
+    of it measure the mug's depth). None when the mask has no depth.
+
+    Args:
+        mask: (h,w) bool.
+        depth: (h,w) float32 metres, NaN = none.
+        margin_m: metres.
+        bleed_px: pixels (square kernel).
+    """
+    own = depth[mask]
+    own = own[np.isfinite(own)]
+    if not own.size:
+        return np.zeros(mask.shape, bool)
+    with np.errstate(invalid="ignore"):
+        return (depth < np.percentile(own, 5) - margin_m) & ~_dilate(mask, bleed_px)
 
 
 def held_by_colour(rgb: np.ndarray, moved: np.ndarray, arm: np.ndarray, hand: np.ndarray, colours: ColourModel, reach_px: int, min_log_odds: float) -> np.ndarray:
@@ -1097,7 +1119,17 @@ class GeometricTracker:
                 if after is None:
                     after = self._place_after(video, ends, sampled_after, sampled_before, radius + p.arrive_search_m)
         masked = 0
+        # outside the detected span, the object is in the hand from the last frame it is seen in its place before
+        # until the first it is seen in its place after (each within held_margin_s): the last resting-place
+        # masks before the span are found walking back from it, the first one after on the way
         margin = p.held_margin_s * video.fps
+        rest_before: dict[int, tuple[np.ndarray | None, bool]] = {}
+        for t in range(seed.start - 1, max(-1, seed.start - int(margin) - 1), -1):
+            rest_before[t] = self._rest_mask(video, video.frame(t), before)
+            if rest_before[t][0] is not None:
+                break
+        left_place = min(rest_before, default=seed.start)
+        arrived = False
         for a in range(0, T, video.chunk):
             z = min(T, a + video.chunk)
             out = np.zeros((z - a, video.h, video.w), bool)
@@ -1125,18 +1157,21 @@ class GeometricTracker:
                     if mask is None:
                         mask = self._rest_mask(video, frame, before if t < seed.start else after)[0]
                 else:
-                    mask, gone = self._rest_mask(video, frame, before if t < seed.start else after)
-                    if gone and colours is not None and min(abs(t - seed.start), abs(t - seed.end)) <= margin:
-                        # taken from its place just outside the detected span (which can start late and end
-                        # early): in the hand, if a hand holds something of its colour (further away the
-                        # hand may hold another object of that colour)
+                    mask, gone = rest_before[t] if t in rest_before else self._rest_mask(video, frame, before if t < seed.start else after)
+                    arrived |= t > seed.end and mask is not None
+                    carried = left_place < t < seed.start or (seed.end < t <= seed.end + margin and not arrived)
+                    if gone and carried and colours is not None:
+                        # off its place just outside the detected span (which can start late and end early):
+                        # in the hand, if a hand holds something of its colour (before it left its place, or
+                        # once it is back, the hand may hold another object of that colour)
                         mask = self._held(frame, colours)
                 if mask is not None:
                     hand = self._hand(frame, hand_colours)
                     if colours is not None:
                         # up to the arm itself: the depth steps keep a dilated margin from it, colour can tell
-                        # the object's pixels in that margin from the hand's
-                        mask = grow_by_colour(mask, frame.rgb, frame.arm | hand, colours, p.colour_ring_px, p.colour_min_log_odds)
+                        # the object's pixels in that margin from the hand's; never onto what stands in front
+                        blocked = frame.arm | hand | in_front_of(mask, frame.depth, p.colour_front_m, p.colour_front_bleed_px)
+                        mask = grow_by_colour(mask, frame.rgb, blocked, colours, p.colour_ring_px, p.colour_min_log_odds)
                     out[t - a] = mask & ~hand
                     masked += 1
             write_masks(a, out)

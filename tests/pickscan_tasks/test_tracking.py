@@ -19,6 +19,7 @@ from pickscan_tasks.tracking import (
     held_by_colour,
     icp_to_segment,
     image_normals,
+    in_front_of,
     largest_cluster,
     learn_object_colours,
     lexicographic_codes,
@@ -208,6 +209,25 @@ def test_held_by_colour_is_the_moved_object_coloured_piece_at_the_hand():
     hand[:] = False
     hand[0:2, 10:12] = True  # the hand above the square's rows: the square touches only the forearm
     assert not held_by_colour(rgb, moved, arm, hand, colours, reach_px=1, min_log_odds=0.5).any()
+
+
+def test_in_front_of_is_nearer_than_the_masks_nearest_by_the_margin_beyond_the_bleed():
+    depth = np.full((7, 12), 1.0, np.float32)
+    mask = np.zeros((7, 12), bool)
+    mask[2:5, 1:4] = True  # 9 pixels at 1.0 m: the 5th percentile is 1.0
+    depth[:, 6] = 0.90  # 10 cm nearer, 3 px beyond the mask's edge
+    depth[:, 8] = 0.97  # 3 cm nearer: within the 5 cm margin
+    depth[:, 4] = 0.50  # next to the mask, where an occluder's depth bleeds over the outline
+    depth[0, 10] = np.nan
+    expected = np.zeros_like(mask)
+    expected[:, 6] = True
+    expected[[0, 6], 4] = True  # the 1-px bleed around the mask covers rows 1..5 of column 4
+    assert (in_front_of(mask, depth, margin_m=0.05, bleed_px=1) == expected).all()
+    expected[:, 4] = False  # a 2-px bleed covers all its rows
+    assert (in_front_of(mask, depth, margin_m=0.05, bleed_px=2) == expected).all()
+    no_depth = depth.copy()
+    no_depth[mask] = np.nan
+    assert not in_front_of(mask, no_depth, margin_m=0.05, bleed_px=1).any()
 
 
 def _arm_colours(scores: dict[tuple[int, int, int], float]) -> ColourModel:
@@ -655,6 +675,85 @@ def test_a_detected_span_starting_late_keeps_the_object_in_the_hand():
     assert held[late].min() >= 0.9
     _, neither = _track(scene, seed, TrackingParams(place_window_s=1.0, held_margin_s=0.0, extend_s=0.0))
     assert neither[late].max() < 0.5
+
+
+class _CarriedScene(_Scene):
+    """From frame 24 the hand (below the object, touching it) takes the object 20 cm sideways and 10 cm up
+    within 4 frames, holds it there until frame 44 and puts it down, 20 cm beside its first place, by frame
+    47."""
+
+    @staticmethod
+    def offset(t: int) -> tuple[float, float]:
+        """(x, y) of the object, metres (y down: up is -y)."""
+        ramp = float(np.clip((t - START) / 4, 0.0, 1.0))
+        down = float(np.clip((t - 44) / 3, 0.0, 1.0))
+        return 0.2 * ramp, -0.1 * ramp * (1.0 - down)
+
+    def truth(self, t: int) -> np.ndarray:
+        ox, oy = self.offset(t)
+        u, v = np.meshgrid(np.arange(W), np.arange(H))
+        x = (u - K[0, 2]) / K[0, 0] * OBJECT_Z + self.cameras[t][0, 3]
+        y = (v - K[1, 2]) / K[1, 1] * OBJECT_Z
+        return (np.abs(x - ox) <= SQUARE) & (np.abs(y - oy) <= SQUARE)
+
+    def hand(self, t: int) -> np.ndarray:
+        obj = self.truth(t)
+        hand = np.zeros_like(obj)
+        if START <= t < 47 and obj.any():
+            bottom = np.flatnonzero(obj.any(axis=1)).max()
+            hand[bottom + 1 : bottom + 6, obj.any(axis=0)] = True
+        return hand
+
+    def frame(self, t: int) -> Frame:
+        return _paint_hand(super().frame(t), self.hand(t))
+
+
+def test_the_object_stays_in_the_hand_from_the_detected_end_until_it_is_put_down():
+    # discovery closed the interaction at frame 30, while the hand holds the object up beside its new place
+    # for 1.4 s more; without the in-hand track's extension, the held pieces keep it until the put-down (the
+    # windows that learn the places begin 1.6 s after the detected end: the hand holding the object still
+    # in the air is no place)
+    scene = _CarriedScene()
+    seed = TrackSeed(id=0, start=START, end=30, best_frame=28, mask=scene.truth(28))
+    params = dict(place_window_s=2.0, place_guard_s=1.6, extend_s=0.0)
+    _, iou = _track(scene, seed, TrackingParams(**params))
+    assert iou[START:56].min() >= 0.9  # measured 1.00: in the hand, put down, at its new place
+    _, short = _track(scene, seed, TrackingParams(**params, held_margin_s=1.0))
+    assert short[31:41].min() >= 0.9 and short[41:45].max() < 0.5  # held for 1 s only
+
+
+class _RedOccluderScene(_Scene):
+    """Frames 5-15: a slab of the object's colour, 25 cm in front of it, covers the right third of the object
+    and 10 cm to its right (another object carried past)."""
+
+    def occluder(self, t: int) -> np.ndarray:
+        u, v = np.meshgrid(np.arange(W), np.arange(H))
+        x = (u - K[0, 2]) / K[0, 0] * OBJECT_Z + self.cameras[t][0, 3]
+        y = (v - K[1, 2]) / K[1, 1] * OBJECT_Z
+        return (5 <= t <= 15) & (x >= SQUARE / 3) & (x <= SQUARE + 0.1) & (np.abs(y) <= SQUARE)
+
+    def truth(self, t: int) -> np.ndarray:
+        return super().truth(t) & ~self.occluder(t)
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        front = self.occluder(t)
+        f.depth[front] = OBJECT_Z - 0.25
+        f.rgb[front] = OBJECT_RGB
+        return f
+
+
+def test_the_colour_growth_does_not_climb_onto_an_occluder_of_the_objects_colour():
+    scene = _RedOccluderScene()
+    seed = TrackSeed(id=0, start=START, end=END, best_frame=BEST, mask=scene.frame(BEST).candidate)
+    passing = list(range(5, 16))
+    rows = int(scene.truth(0).any(axis=1).sum())
+    masks, iou = _track(scene, seed, TrackingParams())
+    # only the bleed: the occluder's pixels within colour_front_bleed_px (3) of the mask (measured 36, IoU 0.73)
+    assert max((masks[t] & scene.occluder(t)).sum() for t in passing) <= 3 * rows and iou[passing].min() >= 0.7
+    masks, iou = _track(scene, seed, TrackingParams(colour_front_m=10.0))
+    # without the depth gate the growth takes the occluder up to colour_ring_px (measured 144, IoU 0.40)
+    assert min((masks[t] & scene.occluder(t)).sum() for t in passing) > 100 and iou[passing].max() < 0.5
 
 
 def test_a_duplicates_poses_are_reexpressed_in_the_survivors_object_frame():
