@@ -147,9 +147,8 @@ def reconstruct_flow(objects_ref: StoreRef, run_dir: str, object_ids: list[str],
     Longest first: every reconstruction before any export, each kind in the order of ``object_ids`` (the
     caller's most work first, :func:`expected_work`), so that the last task to start is a short one (on two
     workers, three unequal objects submitted shortest first left the longest reconstruction running alone at
-    the end). A thread pool
-    starts tasks in submission order; a Dask scheduler by priority, which is set to the same order (it does not
-    keep the submission order of tasks without dependencies).
+    the end). A thread pool starts tasks in submission order; a Dask scheduler by priority, which is set to the
+    same order (it does not keep the submission order of tasks without dependencies).
     """
     import dask
 

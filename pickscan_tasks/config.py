@@ -599,8 +599,8 @@ class TrackingParams(Section):
     """Within this many seconds outside the detected interaction, a frame whose resting place is seen through
     takes the held pieces too, between the last frame that sees the object in its place before the
     interaction and the first that sees it in its place after: the detected span can start late and end
-    early, and the object is in the hand until it is put down (paper-1 s0: the brick carried out of view and
-    back for 150 frames after the detected end, interaction IoU 0.792 -> 0.855). Before it left its place,
+    early, and the object is in the hand until it is put down (paper-1 s0: the brick, detected end 4897, back
+    in view in the hand at 4900 and put down about 5020; interaction IoU 0.792 -> 0.855). Before it left its place,
     or once it is back, a hand may hold another object of its colour (twice s0: the brick and the mug are
     both dark red: with no bound at all, 2bdc032 gave 10 wrong-object frames; with these ends, none)."""
 

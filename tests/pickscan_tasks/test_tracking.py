@@ -459,11 +459,13 @@ class _Scene:
     def __init__(self) -> None:
         self.cameras = np.stack([_camera(t) for t in range(T)])
 
-    def truth(self, t: int) -> np.ndarray:
-        cam = self.cameras[t]
+    def plane_xy(self, t: int, z: float = OBJECT_Z) -> tuple[np.ndarray, np.ndarray]:
+        """(h,w) world x and y where frame ``t``'s pixel rays meet the plane at depth ``z`` (metres)."""
         u, v = np.meshgrid(np.arange(W), np.arange(H))
-        x = (u - K[0, 2]) / K[0, 0] * OBJECT_Z + cam[0, 3]
-        y = (v - K[1, 2]) / K[1, 1] * OBJECT_Z
+        return (u - K[0, 2]) / K[0, 0] * z + self.cameras[t][0, 3], (v - K[1, 2]) / K[1, 1] * z
+
+    def truth(self, t: int) -> np.ndarray:
+        x, y = self.plane_xy(t)
         return (np.abs(x) <= SQUARE) & (np.abs(y + _object_offset(t)) <= SQUARE)  # y points down: lifted = -y
 
     def scene_distance(self, points: np.ndarray) -> np.ndarray:
@@ -555,9 +557,7 @@ class _FlickeringNeighbourScene(_Scene):
     wall behind (as a table's depth does now and then at a grazing angle)."""
 
     def neighbour(self, t: int) -> np.ndarray:
-        u, v = np.meshgrid(np.arange(W), np.arange(H))
-        x = (u - K[0, 2]) / K[0, 0] * OBJECT_Z + self.cameras[t][0, 3]
-        y = (v - K[1, 2]) / K[1, 1] * OBJECT_Z
+        x, y = self.plane_xy(t)
         return (x >= SQUARE + 0.015) & (x <= SQUARE + 0.04) & (np.abs(y) <= SQUARE)
 
     def frame(self, t: int) -> Frame:
@@ -645,9 +645,7 @@ class _PushedScene(_Scene):
 
     def truth(self, t: int) -> np.ndarray:
         z = self.depth_of_object(t)
-        u, v = np.meshgrid(np.arange(W), np.arange(H))
-        x = (u - K[0, 2]) / K[0, 0] * z + self.cameras[t][0, 3]
-        y = (v - K[1, 2]) / K[1, 1] * z
+        x, y = self.plane_xy(t, z)
         return (np.abs(x) <= SQUARE) & (np.abs(y) <= SQUARE)
 
     def hand(self, t: int) -> np.ndarray:
@@ -691,9 +689,7 @@ class _CarriedScene(_Scene):
 
     def truth(self, t: int) -> np.ndarray:
         ox, oy = self.offset(t)
-        u, v = np.meshgrid(np.arange(W), np.arange(H))
-        x = (u - K[0, 2]) / K[0, 0] * OBJECT_Z + self.cameras[t][0, 3]
-        y = (v - K[1, 2]) / K[1, 1] * OBJECT_Z
+        x, y = self.plane_xy(t)
         return (np.abs(x - ox) <= SQUARE) & (np.abs(y - oy) <= SQUARE)
 
     def hand(self, t: int) -> np.ndarray:
@@ -727,9 +723,7 @@ class _RedOccluderScene(_Scene):
     and 10 cm to its right (another object carried past)."""
 
     def occluder(self, t: int) -> np.ndarray:
-        u, v = np.meshgrid(np.arange(W), np.arange(H))
-        x = (u - K[0, 2]) / K[0, 0] * OBJECT_Z + self.cameras[t][0, 3]
-        y = (v - K[1, 2]) / K[1, 1] * OBJECT_Z
+        x, y = self.plane_xy(t)
         return (5 <= t <= 15) & (x >= SQUARE / 3) & (x <= SQUARE + 0.1) & (np.abs(y) <= SQUARE)
 
     def truth(self, t: int) -> np.ndarray:
