@@ -6,6 +6,7 @@ fingerprint covers the code it imports (:func:`pickscan_tasks.common.code_finger
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 
@@ -15,3 +16,27 @@ def masks_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     union = (a | b).reshape(len(a), -1).sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(union > 0, inter / np.maximum(union, 1), np.nan)
+
+
+#: Arm specks narrower than this square (pixels) take no margin (:func:`arm_margin`).
+_ARM_BODY = np.ones((3, 3), np.uint8)
+
+
+def arm_margin(arm: np.ndarray, px: int) -> np.ndarray:
+    """(h,w) bool: the arm mask and the band of ``px`` pixels (a square's reach) around its body, the pixels
+    whose depth the arm's outline mixes with what lies behind it.
+
+    The band is drawn around the mask opened by a 3x3 square: specks of it narrower than 3 px, arm-coloured
+    spots on a held object (the tuna can's blue label beside the blue sleeve, the sugar box), have no such
+    outline. They stay in the result themselves but take no band: banded, they hid 14-19 % of a held object
+    where the arm mask covered 1-5 % of it (paper-1 s0, paper-2 s1, paper-3 s0).
+
+    Args:
+        arm: (h,w) bool arm mask.
+        px: band width in pixels; 0 returns ``arm``.
+    """
+    arm = np.ascontiguousarray(arm, dtype=bool)
+    if px <= 0:
+        return arm
+    body = cv2.morphologyEx(arm.view(np.uint8), cv2.MORPH_OPEN, _ARM_BODY)
+    return arm | cv2.dilate(body, np.ones((2 * px + 1, 2 * px + 1), np.uint8)).view(bool)

@@ -57,6 +57,7 @@ from pickscan_tasks.candidates import fingertip_mask, on_plane
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, run_in_worker_process
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.initial_cloud import DistanceGrid, load_grid
+from pickscan_tasks.masks import arm_margin
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
 from pickscan_tasks.oracle import STEP as ORACLE_STEP
 from storage.geometry import invert_rigid, nearest_pixels, unit_rays
@@ -636,7 +637,7 @@ class GeometricTracker:
             K=K,
             rendered=rendered[box],
             points=camera_points(frame.depth[box], K),
-            arm=_dilate(frame.arm[box], p.arm_dilation_px),
+            arm=arm_margin(frame.arm[box], p.arm_dilation_px),
             candidate=frame.candidate[box],
             moved=np.asarray(frame.distance[box], np.float32) >= self.rho_m,
         )
@@ -825,7 +826,7 @@ class GeometricTracker:
             R, t_ = f.camera[:3, :3], f.camera[:3, 3]
             rotated = pts @ R.T.astype(np.float32)  # world points are rotated + t_
             with np.errstate(invalid="ignore"):
-                sel = ~_dilate(f.arm, p.arm_dilation_px) & (np.linalg.norm(rotated + (t_ - centre).astype(np.float32), axis=-1) <= radius)
+                sel = ~arm_margin(f.arm, p.arm_dilation_px) & (np.linalg.norm(rotated + (t_ - centre).astype(np.float32), axis=-1) <= radius)
             if off_scene:
                 sel &= np.asarray(f.distance, np.float32) >= self.rho_m
             if video.table_plane is not None:
@@ -981,7 +982,7 @@ class GeometricTracker:
         by the tracked model's mask where the two agree (it covers what the candidate misses: parts resting
         on the hand, missing depth). They disagree when tracking drifted; the candidate is then kept alone."""
         p = self.params
-        arm = _dilate(frame.arm, p.arm_dilation_px)
+        arm = arm_margin(frame.arm, p.arm_dilation_px)
         cand = frame.candidate & ~arm
         at_hand = self._at_hand_depth(frame, fingertip_mask(arm, p.hand_band))
         if at_hand is not None:
@@ -1024,7 +1025,7 @@ class GeometricTracker:
     def _held(self, frame: Frame, colours: ColourModel) -> np.ndarray | None:
         """An interaction frame's mask from colour alone (:func:`held_by_colour`); None when it is too small."""
         p = self.params
-        arm = _dilate(frame.arm, p.arm_dilation_px)
+        arm = arm_margin(frame.arm, p.arm_dilation_px)
         hand = fingertip_mask(arm, p.hand_band)
         with np.errstate(invalid="ignore"):
             moved = np.asarray(frame.distance, np.float32) >= self.rho_m
@@ -1047,7 +1048,7 @@ class GeometricTracker:
         if video.arm_colours is None:
             return None
         best = video.frame(seed.best_frame)
-        own = cv2.erode(seed.mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~_dilate(best.arm, p.arm_dilation_px)
+        own = cv2.erode(seed.mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~arm_margin(best.arm, p.arm_dilation_px)
         own &= video.arm_colours.score(best.rgb) <= p.hand_arm_log_odds
         hand = []
         for t in np.unique(np.linspace(seed.start, seed.end, p.hand_frames).round().astype(int)):
@@ -1085,7 +1086,7 @@ class GeometricTracker:
         poses = np.full((T, 4, 4), np.nan)
         model, origin = self._seed(video, seed)
         best = video.frame(seed.best_frame)
-        colours = learn_object_colours(best.rgb, seed.mask, _dilate(best.arm, p.arm_dilation_px), (p.colour_gap_px, p.colour_surround_px), p.colour_bins)
+        colours = learn_object_colours(best.rgb, seed.mask, arm_margin(best.arm, p.arm_dilation_px), (p.colour_gap_px, p.colour_surround_px), p.colour_bins)
         hand_colours = self._hand_colours(video, seed)
         before = after = None
         span = (seed.start, seed.end)  # the frames tracked in the hand: the interaction and its extensions
