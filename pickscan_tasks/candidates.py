@@ -24,7 +24,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import NamedTuple
 
-import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -34,6 +33,7 @@ from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, float16_threshold
 from pickscan_tasks.config import CandidateParams, MovingParams
 from pickscan_tasks.initial_cloud import world_points
 from pickscan_tasks.kernels import blob_boxes_into, edge_neighbours_into, grow_blob_inplace, label_blobs_into, plane_and_edges_into
+from pickscan_tasks.masks import arm_margin
 from pickscan_tasks.progress import frame_progress
 from storage.store import ScanStore
 
@@ -236,15 +236,15 @@ def on_plane(points: np.ndarray, plane: np.ndarray, tolerance: float) -> np.ndar
 
 
 def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, params: CandidateParams, table_plane: np.ndarray | None = None) -> Candidate:
-    """The candidate object mask of one frame: moving minus the (dilated) arm, the table and depth edges, the
-    blob nearest the fingertips, grown back over its outline, its depth holes and the arm's band
-    (:func:`grow_blob`).
+    """The candidate object mask of one frame: moving minus the arm and its margin (:func:`arm_margin`), the
+    table and depth edges, the blob nearest the fingertips, grown back over its outline, its depth holes and the
+    arm's band (:func:`grow_blob`).
 
     Args:
         moving: (h, w) bool moving mask; pixels without depth are expected to be False already.
         arm: (h, w) bool arm mask.
         points: (h, w, 3) float world points in metres, NaN where there is no depth.
-        params: blob area (fraction of h*w), connectivity, fingertip band, arm dilation (pixels, square kernel),
+        params: blob area (fraction of h*w), connectivity, fingertip band, arm margin (pixels, square kernel),
             table tolerance.
         table_plane: (4,) the table's plane (:func:`pickscan_tasks.initial_cloud.dominant_plane`); None: no table.
 
@@ -256,12 +256,7 @@ def candidate_mask(moving: np.ndarray, arm: np.ndarray, points: np.ndarray, para
     h, w = moving.shape
     if arm.shape != (h, w) or points.shape != (h, w, 3):
         raise ValueError(f"moving {moving.shape}, arm {arm.shape} and points {points.shape} do not match")
-    removed = arm
-    r = int(params.arm_dilation_px)
-    if r > 0 and arm.any():
-        kernel = np.ones((2 * r + 1, 2 * r + 1), dtype=np.uint8)
-        removed = cv2.dilate(arm.view(np.uint8), kernel).view(bool)
-    free = moving & ~removed
+    free = moving & ~arm_margin(arm, int(params.arm_dilation_px))
     table, edges = _table_and_edges(points, table_plane, params.table_plane_m, params.depth_edge_m)
     if table is not None:
         free &= ~table

@@ -228,9 +228,9 @@ class CandidateParams(Section):
     """Fingertips = the arm mask's rows in the top this-fraction of its vertical extent."""
 
     arm_dilation_px: int = Field(3, ge=0)
-    """The arm mask is dilated by this many pixels before it is removed: its fringe of mixed and flying pixels
-    otherwise forms small blobs at the fingertips that keep an interaction open while the hand travels
-    (reference: no dilation)."""
+    """The arm mask's body is dilated by this many pixels before it is removed (:func:`~pickscan_tasks.masks.arm_margin`:
+    specks of arm colour on a held object take no band): its fringe of mixed and flying pixels otherwise forms
+    small blobs at the fingertips that keep an interaction open while the hand travels (reference: no dilation)."""
 
     max_fingertip_distance_m: float = Field(0.10, gt=0)
     """The chosen blob's median distance to the fingertips must be at most this; otherwise the frame has no
@@ -383,7 +383,8 @@ class TrackingParams(Section):
     """Pixels around the rendered silhouette searched for the object (the motion from the prediction)."""
 
     arm_dilation_px: int = Field(2, ge=0)
-    """The arm mask grows by this many pixels before it is excluded (its fringe of mixed pixels)."""
+    """The arm mask's body grows by this many pixels before it is excluded (its fringe of mixed pixels; specks
+    of arm colour on the object take no band, :func:`~pickscan_tasks.masks.arm_margin`)."""
 
     extend_s: float = Field(10.0, ge=0)
     """The in-hand track goes on for up to this many seconds beyond the detected interaction, in both

@@ -28,8 +28,9 @@ def arm_margin(arm: np.ndarray, px: int) -> np.ndarray:
 
     The band is drawn around the mask opened by a 3x3 square: specks of it narrower than 3 px, arm-coloured
     spots on a held object (the tuna can's blue label beside the blue sleeve, the sugar box), have no such
-    outline. They stay in the result themselves but take no band: banded, they hid 14-19 % of a held object
-    where the arm mask covered 1-5 % of it (paper-1 s0, paper-2 s1, paper-3 s0).
+    outline. They stay in the result themselves but take no band: with a 3 px band the arm mask hid 17-26 % of
+    the held objects while covering 1-5 % of them, 14-18 % with the specks unbanded (paper-1 s0, paper-2 s1,
+    paper-3 s0).
 
     Args:
         arm: (h,w) bool arm mask.

@@ -277,6 +277,17 @@ def test_candidate_excludes_dilated_arm_and_keeps_nearest_blob():
     assert not out_of_reach.mask.any() and out_of_reach.d_object == math.inf
 
 
+def test_candidate_keeps_the_margin_of_an_arm_speck_on_the_object():
+    moving, arm, pts = candidate_scene()
+    arm[6, 9] = True  # a pixel of arm colour on the held object (its label shares the sleeve's colour)
+    params = CandidateParams(min_blob_fraction=10 / 400, arm_dilation_px=1, grow_px=0)
+    cand = candidate_mask(moving, arm, pts, params).mask
+    expected = np.zeros((20, 20), dtype=bool)
+    expected[5:9, 8:12] = True
+    expected[6, 9] = False  # the speck stays out; banded, it took 9 of the 16 pixels, leaving 7 (minimum blob 10)
+    np.testing.assert_array_equal(cand, expected)
+
+
 def test_on_plane_hand_values():
     pts = np.array([[[0, 0, 1.0], [0, 0, 1.009], [0, 0, 1.011], [NAN, NAN, NAN]]], np.float32)
     np.testing.assert_array_equal(on_plane(pts, np.array([0, 0, -1.0, 1.0]), 0.01), [[True, True, False, False]])
