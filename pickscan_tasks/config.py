@@ -228,9 +228,10 @@ class CandidateParams(Section):
     """Fingertips = the arm mask's rows in the top this-fraction of its vertical extent."""
 
     arm_dilation_px: int = Field(3, ge=0)
-    """The arm mask's body is dilated by this many pixels before it is removed (:func:`~pickscan_tasks.masks.arm_margin`:
-    specks of arm colour on a held object take no band): its fringe of mixed and flying pixels otherwise forms
-    small blobs at the fingertips that keep an interaction open while the hand travels (reference: no dilation)."""
+    """The arm mask's body is dilated by this many pixels before it is removed (specks of arm colour on a held
+    object take no band, :func:`~pickscan_tasks.masks.arm_margin`): its fringe of mixed and flying pixels
+    otherwise forms small blobs at the fingertips that keep an interaction open while the hand travels
+    (reference: no dilation)."""
 
     max_fingertip_distance_m: float = Field(0.10, gt=0)
     """The chosen blob's median distance to the fingertips must be at most this; otherwise the frame has no

@@ -1,4 +1,5 @@
-"""Overlap of per-frame masks, used by processing (best-frame stability) and by evaluation alike.
+"""Per-frame mask operations shared by several steps: the overlap of masks (best-frame stability and the
+evaluation alike) and the arm's margin (candidates and tracking).
 
 Its own module so that the processing steps that use it do not import the evaluation measures: a step's cache
 fingerprint covers the code it imports (:func:`pickscan_tasks.common.code_fingerprint`).
