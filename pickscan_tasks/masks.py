@@ -19,6 +19,14 @@ def masks_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.where(union > 0, inter / np.maximum(union, 1), np.nan)
 
 
+def dilate_square(mask: np.ndarray, px: int) -> np.ndarray:
+    """(h,w) bool: ``mask`` grown by ``px`` pixels in every direction (a (2 px + 1)-square kernel); ``mask``
+    itself when ``px`` <= 0."""
+    if px <= 0:
+        return mask
+    return cv2.dilate(mask.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)).astype(bool)
+
+
 #: Arm specks narrower than this square (pixels) take no margin (:func:`arm_margin`).
 _ARM_BODY = np.ones((3, 3), np.uint8)
 
@@ -40,5 +48,4 @@ def arm_margin(arm: np.ndarray, px: int) -> np.ndarray:
     arm = np.ascontiguousarray(arm, dtype=bool)
     if px <= 0:
         return arm
-    body = cv2.morphologyEx(arm.view(np.uint8), cv2.MORPH_OPEN, _ARM_BODY)
-    return arm | cv2.dilate(body, np.ones((2 * px + 1, 2 * px + 1), np.uint8)).view(bool)
+    return arm | dilate_square(cv2.morphologyEx(arm.view(np.uint8), cv2.MORPH_OPEN, _ARM_BODY), px)

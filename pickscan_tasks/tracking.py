@@ -57,7 +57,7 @@ from pickscan_tasks.candidates import fingertip_mask, on_plane
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, run_in_worker_process
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.initial_cloud import DistanceGrid, load_grid
-from pickscan_tasks.masks import arm_margin
+from pickscan_tasks.masks import arm_margin, dilate_square
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
 from pickscan_tasks.oracle import STEP as ORACLE_STEP
 from storage.geometry import invert_rigid, nearest_pixels, unit_rays
@@ -370,7 +370,7 @@ def learn_object_colours(rgb: np.ndarray, mask: np.ndarray, excluded: np.ndarray
         The model (log-odds object vs surroundings), None when either sample is empty.
     """
     inside = cv2.erode(mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool) & ~excluded
-    ring = (_dilate(mask, ring_px[1]) & ~_dilate(mask, ring_px[0])) | (excluded & _dilate(mask, ring_px[1]))
+    ring = (dilate_square(mask, ring_px[1]) & ~dilate_square(mask, ring_px[0])) | (excluded & dilate_square(mask, ring_px[1]))
     if not inside.any() or not ring.any():
         return None
     return ColourModel.learn(rgb[inside], rgb[ring], bins)
@@ -396,7 +396,7 @@ def grow_by_colour(mask: np.ndarray, rgb: np.ndarray, excluded: np.ndarray, colo
         return mask
     m = mask[box]
     out = mask.copy()
-    join = _dilate(m, ring_px) & ~m & ~excluded[box]
+    join = dilate_square(m, ring_px) & ~m & ~excluded[box]
     if join.any():
         join[join] = colours.score(rgb[box][join]) > min_log_odds
     labels, _ = ndimage.label(m | join, structure=np.ones((3, 3), bool))
@@ -413,7 +413,7 @@ def in_front_of(mask: np.ndarray, depth: np.ndarray, margin_m: float, bleed_px: 
     than the mask's nearest (its 5th percentile, a few stray pixels aside): something standing in front of
     the object, not its outline. The pixels next to the mask are left out: at an occluder's edge the depth
     bleeds over the object's outline (paper-1 s0: the mustard bottle's pixels beside the mug carried in front
-    of it measure the mug's depth). None when the mask has no depth.
+    of it measure the mug's depth). All False when the mask has no depth.
 
     Args:
         mask: (h,w) bool.
@@ -426,7 +426,7 @@ def in_front_of(mask: np.ndarray, depth: np.ndarray, margin_m: float, bleed_px: 
     if not own.size:
         return np.zeros(mask.shape, bool)
     with np.errstate(invalid="ignore"):
-        return (depth < np.percentile(own, 5) - margin_m) & ~_dilate(mask, bleed_px)
+        return (depth < np.percentile(own, 5) - margin_m) & ~dilate_square(mask, bleed_px)
 
 
 def held_by_colour(rgb: np.ndarray, moved: np.ndarray, arm: np.ndarray, hand: np.ndarray, colours: ColourModel, reach_px: int, min_log_odds: float) -> np.ndarray:
@@ -451,7 +451,7 @@ def held_by_colour(rgb: np.ndarray, moved: np.ndarray, arm: np.ndarray, hand: np
     if sel.any():
         sel[sel] = colours.score(rgb[sel]) > min_log_odds
     labels, _ = ndimage.label(sel, structure=np.ones((3, 3), bool))
-    touching = np.unique(labels[_dilate(hand, reach_px) & sel])
+    touching = np.unique(labels[dilate_square(hand, reach_px) & sel])
     return np.isin(labels, touching[touching > 0])
 
 
@@ -579,12 +579,6 @@ def _facing(points: np.ndarray, normals: np.ndarray, min_cos: float) -> np.ndarr
     return cos > min_cos
 
 
-def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
-    if px <= 0:
-        return mask
-    return cv2.dilate(mask.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)).astype(bool)
-
-
 @dataclass(frozen=True)
 class HandColours:
     """What tells the pixels of the hand that the arm mask missed (its shaded fingers beside a held object) from
@@ -658,7 +652,7 @@ class GeometricTracker:
         seen = seen[~view.arm[v, u]]
         if len(seen) > p.icp_points:
             seen = seen[:: int(np.ceil(len(seen) / p.icp_points))]
-        sel = _dilate(np.isfinite(view.rendered), p.search_margin_px) & ~view.arm & view.moved & np.isfinite(view.points[..., 2])
+        sel = dilate_square(np.isfinite(view.rendered), p.search_margin_px) & ~view.arm & view.moved & np.isfinite(view.points[..., 2])
         normals = image_normals(view.points, sel)
         sel &= _facing(view.points, normals, p.min_facing_cos)
         if p.icp_target_candidate and (view.candidate & sel).sum() >= p.min_inliers:
@@ -681,7 +675,7 @@ class GeometricTracker:
         sil = np.isfinite(view.rendered)
         z = view.points[..., 2]
         valid = np.isfinite(z)
-        region = _dilate(sil, p.region_dilation_px) & ~view.arm & valid
+        region = dilate_square(sil, p.region_dilation_px) & ~view.arm & valid
         near = np.zeros_like(region)
         idx = np.flatnonzero(region)
         if idx.size and model.tree is not None:
@@ -698,7 +692,7 @@ class GeometricTracker:
         ``grow_adjacency_m`` of it: the surface grows as the hand turns new sides into view, but a wrong
         candidate (another object, an unsegmented hand) cannot jump in."""
         p = self.params
-        sel = view.candidate & ~view.arm & _dilate(np.isfinite(view.rendered), p.grow_dilation_px)
+        sel = view.candidate & ~view.arm & dilate_square(np.isfinite(view.rendered), p.grow_dilation_px)
         idx = np.flatnonzero(sel)
         if not idx.size or model.tree is None:
             return
@@ -1053,7 +1047,7 @@ class GeometricTracker:
         hand = []
         for t in np.unique(np.linspace(seed.start, seed.end, p.hand_frames).round().astype(int)):
             f = video.frame(int(t))
-            hand.append(f.rgb[f.arm & _dilate(f.candidate, p.hand_reach_px)])
+            hand.append(f.rgb[f.arm & dilate_square(f.candidate, p.hand_reach_px)])
         hand_px = np.concatenate(hand)
         if not own.any() or not len(hand_px):
             return None
@@ -1066,7 +1060,7 @@ class GeometricTracker:
         p = self.params
         if colours is None or not frame.arm.any():
             return np.zeros(frame.arm.shape, bool)
-        near = _dilate(frame.arm, p.hand_reach_px)
+        near = dilate_square(frame.arm, p.hand_reach_px)
         rgb = frame.rgb[near]
         hand = np.zeros(frame.arm.shape, bool)
         hand[near] = (colours.arm.score(rgb) > p.hand_arm_log_odds) & (colours.hand_vs_object.score(rgb) > p.hand_log_odds)
