@@ -24,6 +24,7 @@ from prefect import task
 
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, writing_step
 from pickscan_tasks.config import ReconstructionParams
+from pickscan_tasks.masks import dilate_square
 from storage.errors import ScanInputError
 from storage.geometry import invert_rigid, mean_rigid, unit_rays
 from storage.store import ScanStore
@@ -128,12 +129,10 @@ def fusable_mask(object_mask: np.ndarray, arm_mask: np.ndarray, depth: np.ndarra
     mask = object_mask.astype(np.uint8)
     if params.mask_erosion_px:
         mask = cv2.erode(mask, np.ones((2 * params.mask_erosion_px + 1,) * 2, np.uint8))
-    arm = arm_mask.astype(np.uint8)
-    if params.arm_dilation_px:
-        arm = cv2.dilate(arm, np.ones((2 * params.arm_dilation_px + 1,) * 2, np.uint8))
+    arm = dilate_square(np.asarray(arm_mask, dtype=bool), params.arm_dilation_px)
     with np.errstate(invalid="ignore"):
         has_depth = np.isfinite(depth) & (depth > 0) & (depth <= params.depth_trunc_m)
-    return (mask > 0) & (arm == 0) & has_depth
+    return (mask > 0) & ~arm & has_depth
 
 
 def masked_points(depth: np.ndarray, rgb: np.ndarray, mask: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
