@@ -141,7 +141,9 @@ class DistanceGrid:
         values = edt.edt(~occupied, anisotropy=(cell, cell, cell), black_border=False, parallel=default_workers()).astype(np.float32, copy=False)
         near = np.flatnonzero(values.reshape(-1) <= band + cell)
         centres = np.stack(np.unravel_index(near, values.shape), axis=1) * cell + lo
-        exact, _ = cKDTree(points).query(centres, workers=-1)
+        # A cloud point lies within half a cell diagonal of its occupied cell's centre, so these cells' nearest
+        # points are all closer than band + 2 cells: the bound prunes the search without changing an answer.
+        exact, _ = cKDTree(points).query(centres, workers=-1, distance_upper_bound=band + 2 * cell)
         values.reshape(-1)[near] = exact
         return cls(values=values, origin=lo, cell=cell, num_points=len(points))
 

@@ -15,6 +15,10 @@ The static-phase voxel fusion (initial cloud, static end's bootstrap scene) puts
 hash table of voxels in one pass instead of sorting them: the same sums to the bit, clutter s0's 173 fused
 frames in 0.5 instead of 1.4 s.
 
+Pose refinement's ICP finds its correspondences among the initial cloud's points bucketed into cells as wide
+as its gate, and sums each Gauss-Newton step's normal equations in the same pass: clutter s0's 234 keyframes
+in 2.3-2.6 instead of 3.8-4.1 s (4.0-4.4 against 6.9-7.4 CPU-seconds), the refined poses equal to 4e-16 m.
+
 The kernels release the GIL (``nogil``), so the steps' chunk threads run them in parallel, and are cached on
 disk after their first compilation (about 2 s).
 """
@@ -574,3 +578,145 @@ def rehash_voxels_into(table: np.ndarray, new_table: np.ndarray) -> None:
         slot = _slot_of(key, new_table, shift)
         for c in range(table.shape[1]):
             new_table[slot, c] = table[s, c]
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest_in_cell(qx: float, qy: float, qz: float, points: np.ndarray, first: int, stop: int, best: float, found: int) -> tuple[float, int]:
+    """The nearest of ``points[first:stop]`` if closer than ``best`` (squared), else ``(best, found)``."""
+    for n in range(first, stop):
+        dx = qx - np.float64(points[n, 0])
+        dy = qy - np.float64(points[n, 1])
+        dz = qz - np.float64(points[n, 2])
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 < best:
+            best = d2
+            found = n
+    return best, found
+
+
+@numba.njit(cache=True, nogil=True)
+def nearest_within_into(queries: np.ndarray, points: np.ndarray, cell_start: np.ndarray, dims: np.ndarray, origin: np.ndarray, cell: float, radius: float, dist: np.ndarray, index: np.ndarray) -> None:
+    """Nearest of ``points`` strictly closer than ``radius`` to each query, among the 27 cells around the query's.
+
+    The points are sorted by cell (cells of ``cell`` >= ``radius`` metres, raster order with the last axis
+    fastest); cell c's points are ``points[cell_start[c]:cell_start[c + 1]]``. The query's own cell is searched
+    first, and a neighbouring cell only when its box is nearer than the best point so far. Squared distances
+    are summed in float64 over the axes in order, as ``scipy.spatial.cKDTree`` does, so the point found is the
+    tree's.
+
+    Args:
+        queries: (M,3) float64, rows with a NaN find nothing.
+        points: (N,3) float32, sorted by cell.
+        cell_start: (X*Y*Z+1,) int64.
+        dims: (3,) int64 grid shape (X, Y, Z).
+        origin: (3,) float64 corner of cell (0,0,0).
+        cell, radius: metres.
+        dist: (M,) float64 out: the distance, inf where there is none within ``radius``.
+        index: (M,) int64 out: the row in ``points``, N where there is none.
+    """
+    X, Y, Z = dims[0], dims[1], dims[2]
+    bound = radius * radius
+    for m in range(queries.shape[0]):
+        qx, qy, qz = queries[m, 0], queries[m, 1], queries[m, 2]
+        best = bound
+        found = points.shape[0]
+        if np.isfinite(qx) and np.isfinite(qy) and np.isfinite(qz):
+            fx = (qx - origin[0]) / cell
+            fy = (qy - origin[1]) / cell
+            fz = (qz - origin[2]) / cell
+            ci, cj, ck = int(np.floor(fx)), int(np.floor(fy)), int(np.floor(fz))
+            if 0 <= ci < X and 0 <= cj < Y and 0 <= ck < Z:
+                c = (ci * Y + cj) * Z + ck
+                best, found = _nearest_in_cell(qx, qy, qz, points, cell_start[c], cell_start[c + 1], best, found)
+            for i in range(max(ci - 1, 0), min(ci + 2, X)):
+                gx = max(i - fx, 0.0, fx - (i + 1)) * cell  # distance from the query to cell i's slab
+                for j in range(max(cj - 1, 0), min(cj + 2, Y)):
+                    gy = max(j - fy, 0.0, fy - (j + 1)) * cell
+                    row = (i * Y + j) * Z
+                    for k in range(max(ck - 1, 0), min(ck + 2, Z)):
+                        if i == ci and j == cj and k == ck:
+                            continue
+                        gz = max(k - fz, 0.0, fz - (k + 1)) * cell
+                        if gx * gx + gy * gy + gz * gz < best:
+                            best, found = _nearest_in_cell(qx, qy, qz, points, cell_start[row + k], cell_start[row + k + 1], best, found)
+        if found < points.shape[0]:
+            dist[m] = np.sqrt(best)
+            index[m] = found
+        else:
+            dist[m] = np.inf
+            index[m] = points.shape[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def point_to_plane_system_into(source: np.ndarray, pose: np.ndarray, points: np.ndarray, normals: np.ndarray, cell_start: np.ndarray, dims: np.ndarray, origin: np.ndarray, cell: float, radius: float, huber: float, A: np.ndarray, b: np.ndarray) -> int:
+    """One Gauss-Newton step's normal equations of robust point-to-plane ICP, in one pass over the points.
+
+    Each source point moved by ``pose`` is matched to its nearest target point closer than ``radius`` (the
+    search of :func:`nearest_within_into`); a match with residual ``r = (p - q) . n`` adds ``w J^T J`` to ``A``
+    and ``-w J r`` to ``b``, with ``J = [p x n, n]`` (the derivative for a left perturbation (omega, t)) and
+    the Huber weight ``w = 1`` for ``|r| <= huber``, else ``huber / |r|``.
+
+    Args:
+        source: (N,3) float64 points in the moving frame.
+        pose: (4,4) float64, the current moving-to-target transform.
+        points, normals: (M,3) float32 target points sorted by cell and their unit normals in the same order.
+        cell_start, dims, origin, cell: the cell grid of ``points`` (see :func:`nearest_within_into`).
+        radius: correspondence distance, metres.
+        huber: metres.
+        A: (6,6) float64 out.
+        b: (6,) float64 out.
+
+    Returns:
+        The number of source points with a match.
+    """
+    X, Y, Z = dims[0], dims[1], dims[2]
+    bound = radius * radius
+    A[:] = 0.0
+    b[:] = 0.0
+    matches = 0
+    J = np.empty(6)
+    for m in range(source.shape[0]):
+        sx, sy, sz = source[m, 0], source[m, 1], source[m, 2]
+        qx = pose[0, 0] * sx + pose[0, 1] * sy + pose[0, 2] * sz + pose[0, 3]
+        qy = pose[1, 0] * sx + pose[1, 1] * sy + pose[1, 2] * sz + pose[1, 3]
+        qz = pose[2, 0] * sx + pose[2, 1] * sy + pose[2, 2] * sz + pose[2, 3]
+        if not (np.isfinite(qx) and np.isfinite(qy) and np.isfinite(qz)):
+            continue
+        best = bound
+        found = -1
+        fx = (qx - origin[0]) / cell
+        fy = (qy - origin[1]) / cell
+        fz = (qz - origin[2]) / cell
+        ci, cj, ck = int(np.floor(fx)), int(np.floor(fy)), int(np.floor(fz))
+        if 0 <= ci < X and 0 <= cj < Y and 0 <= ck < Z:
+            c = (ci * Y + cj) * Z + ck
+            best, found = _nearest_in_cell(qx, qy, qz, points, cell_start[c], cell_start[c + 1], best, found)
+        for i in range(max(ci - 1, 0), min(ci + 2, X)):
+            gx = max(i - fx, 0.0, fx - (i + 1)) * cell
+            for j in range(max(cj - 1, 0), min(cj + 2, Y)):
+                gy = max(j - fy, 0.0, fy - (j + 1)) * cell
+                row = (i * Y + j) * Z
+                for k in range(max(ck - 1, 0), min(ck + 2, Z)):
+                    if i == ci and j == cj and k == ck:
+                        continue
+                    gz = max(k - fz, 0.0, fz - (k + 1)) * cell
+                    if gx * gx + gy * gy + gz * gz < best:
+                        best, found = _nearest_in_cell(qx, qy, qz, points, cell_start[row + k], cell_start[row + k + 1], best, found)
+        if found < 0:
+            continue
+        matches += 1
+        nx, ny, nz = np.float64(normals[found, 0]), np.float64(normals[found, 1]), np.float64(normals[found, 2])
+        r = (qx - np.float64(points[found, 0])) * nx + (qy - np.float64(points[found, 1])) * ny + (qz - np.float64(points[found, 2])) * nz
+        w = 1.0 if abs(r) <= huber else huber / abs(r)
+        J[0] = qy * nz - qz * ny
+        J[1] = qz * nx - qx * nz
+        J[2] = qx * ny - qy * nx
+        J[3], J[4], J[5] = nx, ny, nz
+        for u in range(6):
+            b[u] -= w * J[u] * r
+            for v in range(u, 6):
+                A[u, v] += w * J[u] * J[v]
+    for u in range(6):
+        for v in range(u):
+            A[u, v] = A[v, u]
+    return matches

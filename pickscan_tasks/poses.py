@@ -1,7 +1,8 @@
 """Step 4: camera pose refinement of the ``camera`` step's poses (device VIO or RGB-D odometry) against the initial scene.
 
 One frame per ``keyframe_interval_s`` is aligned to the initial cloud by robust point-to-plane ICP (Gauss-Newton with a
-Huber weight, correspondences from a KD-tree built once); the correction ``T_refined @ T_vio^-1`` of the
+Huber weight, correspondences within the gate from a cell grid built once, each step's normal equations in
+one compiled pass: :class:`PointToPlaneTarget`); the correction ``T_refined @ T_vio^-1`` of the
 frames in between is interpolated (slerp and linear), because VIO drift is slow. Moving pixels (the arm, a
 held object) are outliers that the correspondence gate and the robust weight keep out.
 """
@@ -17,6 +18,8 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, camera_poses, writing_step
 from pickscan_tasks.config import PoseParams
+from pickscan_tasks.kernels import point_to_plane_system_into
+from pickscan_tasks.neighbours import NearestWithin
 from storage.capture import default_workers
 
 #: Huber threshold of the point-to-plane residual, metres (about twice the depth noise at arm's length).
@@ -45,14 +48,30 @@ def estimate_normals(points: np.ndarray, k: int = 12, tree: cKDTree | None = Non
     return np.concatenate(parts)
 
 
-def icp_point_to_plane(
-    source: np.ndarray,
-    target_tree: cKDTree,
-    target_points: np.ndarray,
-    target_normals: np.ndarray,
-    init: np.ndarray,
-    params: PoseParams,
-) -> tuple[np.ndarray, float]:
+class PointToPlaneTarget:
+    """The initial cloud as ICP's target: its points in a cell grid for correspondences within a fixed radius
+    (:class:`pickscan_tasks.neighbours.NearestWithin`) and their normals in the grid's order.
+
+    Args:
+        points: (N,3) world points.
+        normals: (N,3) their unit normals.
+        radius: the correspondence distance, metres.
+    """
+
+    def __init__(self, points: np.ndarray, normals: np.ndarray, radius: float) -> None:
+        self.grid = NearestWithin(points, radius)
+        self.normals = np.ascontiguousarray(np.asarray(normals, np.float32)[self.grid.order])
+
+    def normal_equations(self, source: np.ndarray, pose: np.ndarray, huber: float) -> tuple[np.ndarray, np.ndarray, int]:
+        """``(A (6,6), b (6,), matches)`` of one robust Gauss-Newton step for camera-frame ``source`` (N,3) at
+        camera-to-world ``pose`` (:func:`pickscan_tasks.kernels.point_to_plane_system_into`)."""
+        A, b = np.empty((6, 6)), np.empty(6)
+        g = self.grid
+        matches = point_to_plane_system_into(np.ascontiguousarray(source, np.float64), np.ascontiguousarray(pose, np.float64), g.sorted_points, self.normals, g.cell_start, g.dims, g.origin, g.cell, g.radius, huber, A, b)
+        return A, b, matches
+
+
+def icp_point_to_plane(source: np.ndarray, target: PointToPlaneTarget, init: np.ndarray, params: PoseParams) -> tuple[np.ndarray, float]:
     """Align camera-frame points ``source`` (N,3) to the target cloud, starting from camera-to-world ``init``.
 
     Returns:
@@ -61,20 +80,10 @@ def icp_point_to_plane(
     T = init.copy()
     inlier_fraction = 0.0
     for _ in range(params.iterations):
-        p = source @ T[:3, :3].T + T[:3, 3]
-        # one thread per query: the keyframes already run on a thread per core, and a pool started for every
-        # query of 1500 points spent 21 of refine_poses' 31 s waiting on its threads (paper-1 s0, 2 busy cores)
-        dist, idx = target_tree.query(p, distance_upper_bound=params.max_correspondence_m)
-        ok = np.isfinite(dist)
-        inlier_fraction = float(ok.mean()) if len(ok) else 0.0
-        if ok.sum() < 30:
+        A, b, matches = target.normal_equations(source, T, HUBER_M)
+        inlier_fraction = matches / len(source) if len(source) else 0.0
+        if matches < 30:
             break
-        p, q, n = p[ok], target_points[idx[ok]], target_normals[idx[ok]]
-        r = ((p - q) * n).sum(axis=1)
-        w = np.where(np.abs(r) <= HUBER_M, 1.0, HUBER_M / np.maximum(np.abs(r), 1e-12))
-        J = np.concatenate([np.cross(p, n), n], axis=1)  # d r / d (omega, t) for a left perturbation
-        A = (J * w[:, None]).T @ J
-        b = -(J * w[:, None]).T @ r
         try:
             x = np.linalg.solve(A + 1e-9 * np.eye(6), b)
         except np.linalg.LinAlgError:
@@ -128,13 +137,13 @@ def interpolate_corrections(frames: np.ndarray, corrections: np.ndarray, num_fra
     return out
 
 
-def refine_keyframe(depth: np.ndarray, vio_pose: np.ndarray, K: np.ndarray, tree: cKDTree, cloud: np.ndarray, normals: np.ndarray, params: PoseParams, depth_trunc: float, rng: np.random.Generator) -> tuple[np.ndarray, float] | None:
+def refine_keyframe(depth: np.ndarray, vio_pose: np.ndarray, K: np.ndarray, target: PointToPlaneTarget, params: PoseParams, depth_trunc: float, rng: np.random.Generator) -> tuple[np.ndarray, float] | None:
     """One keyframe's refined camera-to-world pose and inlier fraction; None when it has under 100 depth pixels.
 
     Args:
         depth: (h,w) metres, NaN where missing.
         vio_pose: (4,4) its ``camera`` step pose, the start.
-        tree, cloud, normals: the initial cloud (N,3), its KD-tree and its (N,3) normals.
+        target: the initial cloud with its normals.
         rng: draws the ``params.sample_points`` pixels aligned.
     """
     depth = np.asarray(depth, np.float32)
@@ -144,7 +153,7 @@ def refine_keyframe(depth: np.ndarray, vio_pose: np.ndarray, K: np.ndarray, tree
     pick = rng.choice(len(v), min(params.sample_points, len(v)), replace=False)
     z = depth[v[pick], u[pick]]
     src = np.stack([(u[pick] - K[0, 2]) / K[0, 0] * z, (v[pick] - K[1, 2]) / K[1, 1] * z, z], axis=1)
-    return icp_point_to_plane(src, tree, cloud, normals, vio_pose, params)
+    return icp_point_to_plane(src, target, vio_pose, params)
 
 
 def refine_poses(depth, vio: np.ndarray, K: np.ndarray, cloud: np.ndarray, fps: float, params: PoseParams, depth_trunc: float, seed: int = 0, chunk: int = 32) -> tuple[np.ndarray, dict]:
@@ -163,15 +172,14 @@ def refine_poses(depth, vio: np.ndarray, K: np.ndarray, cloud: np.ndarray, fps: 
     T = len(vio)
     if not params.refine or T == 0:
         return vio.copy(), {"refined": False}
-    tree = cKDTree(cloud)
-    normals = estimate_normals(cloud, tree=tree)
+    target = PointToPlaneTarget(cloud, estimate_normals(cloud), params.max_correspondence_m)
     stride = max(1, int(round(params.keyframe_interval_s * fps)))
     keyframes = np.unique(np.r_[np.arange(0, T, stride), T - 1])
 
     def block(start: int) -> list[tuple[int, tuple[np.ndarray, float] | None]]:
         frames = np.asarray(depth[start : start + chunk])
         return [
-            (int(f), refine_keyframe(frames[f - start], vio[f], K, tree, cloud, normals, params, depth_trunc, np.random.default_rng([seed, int(f)])))
+            (int(f), refine_keyframe(frames[f - start], vio[f], K, target, params, depth_trunc, np.random.default_rng([seed, int(f)])))
             for f in keyframes[(keyframes >= start) & (keyframes < start + chunk)]
         ]
 

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from pickscan_tasks.config import PoseParams
-from pickscan_tasks.poses import estimate_normals, icp_point_to_plane, interpolate_corrections, refine_poses
+from pickscan_tasks.poses import PointToPlaneTarget, estimate_normals, icp_point_to_plane, interpolate_corrections, refine_poses
 
 
 def _corner(rng):
@@ -30,7 +29,8 @@ def test_icp_recovers_a_small_pose_error():
     start = true.copy()
     start[:3, :3] = Rotation.from_euler("z", 1.5, degrees=True).as_matrix() @ true[:3, :3]
     start[:3, 3] += [0.01, -0.008, 0.006]
-    refined, inliers = icp_point_to_plane(source, cKDTree(cloud), cloud, estimate_normals(cloud), start, PoseParams(iterations=15))
+    params = PoseParams(iterations=15)
+    refined, inliers = icp_point_to_plane(source, PointToPlaneTarget(cloud, estimate_normals(cloud), params.max_correspondence_m), start, params)
     assert inliers > 0.95
     assert np.linalg.norm(refined[:3, 3] - true[:3, 3]) < 0.002
     angle = np.degrees(np.linalg.norm(Rotation.from_matrix(refined[:3, :3] @ true[:3, :3].T).as_rotvec()))
@@ -100,3 +100,31 @@ def test_refinement_removes_a_constant_device_error_whatever_the_chunking():
     # the same poses as one block of 32
     again, _ = refine_poses(depth, device, K, _corner(np.random.default_rng(2)), fps=4.0, params=params, depth_trunc=5.0, chunk=5)
     np.testing.assert_array_equal(again, refined)
+
+
+def test_point_to_plane_normal_equations_match_the_array_formula():
+    """The compiled one-pass system equals the textbook one: KD-tree matches, Huber weights, J = [p x n, n]."""
+    from scipy.spatial import cKDTree
+
+    from pickscan_tasks.poses import HUBER_M
+
+    rng = np.random.default_rng(5)
+    cloud = _corner(rng)
+    normals = estimate_normals(cloud)
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("xyz", [0.3, -0.2, 0.4], degrees=True).as_matrix()
+    pose[:3, 3] = [0.004, -0.003, 0.002]
+    source = cloud[rng.choice(len(cloud), 800, replace=False)].astype(np.float64) + rng.normal(0, 0.004, (800, 3))
+    A, b, matches = PointToPlaneTarget(cloud, normals, 0.015).normal_equations(source, pose, HUBER_M)
+
+    p = source @ pose[:3, :3].T + pose[:3, 3]
+    dist, idx = cKDTree(cloud).query(p, distance_upper_bound=0.015)
+    ok = np.isfinite(dist)
+    p, q, n = p[ok], cloud[idx[ok]].astype(np.float64), normals[idx[ok]].astype(np.float64)
+    r = ((p - q) * n).sum(axis=1)
+    w = np.where(np.abs(r) <= HUBER_M, 1.0, HUBER_M / np.abs(r))
+    J = np.concatenate([np.cross(p, n), n], axis=1)
+    assert matches == ok.sum() and 500 < matches < 800  # some points beyond 1.5 cm have no match
+    assert (w < 1).any()  # the Huber weight is exercised
+    np.testing.assert_allclose(A, (J * w[:, None]).T @ J, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(b, -(J * w[:, None]).T @ r, rtol=1e-10, atol=1e-14)
