@@ -595,12 +595,42 @@ def _nearest_in_cell(qx: float, qy: float, qz: float, points: np.ndarray, first:
 
 
 @numba.njit(cache=True, nogil=True)
+def _nearest_within(qx: float, qy: float, qz: float, points: np.ndarray, cell_start: np.ndarray, dims: np.ndarray, origin: np.ndarray, cell: float, bound: float) -> tuple[float, int]:
+    """``(squared distance, row)`` of the nearest of ``points`` with squared distance under ``bound`` to the
+    (finite) query, ``(bound, -1)`` when there is none; the query's own cell first, then each of the 26 around
+    it whose box is nearer than the best so far (see :func:`nearest_within_into`)."""
+    X, Y, Z = dims[0], dims[1], dims[2]
+    best = bound
+    found = -1
+    fx = (qx - origin[0]) / cell
+    fy = (qy - origin[1]) / cell
+    fz = (qz - origin[2]) / cell
+    ci, cj, ck = int(np.floor(fx)), int(np.floor(fy)), int(np.floor(fz))
+    if 0 <= ci < X and 0 <= cj < Y and 0 <= ck < Z:
+        c = (ci * Y + cj) * Z + ck
+        best, found = _nearest_in_cell(qx, qy, qz, points, cell_start[c], cell_start[c + 1], best, found)
+    for i in range(max(ci - 1, 0), min(ci + 2, X)):
+        gx = max(i - fx, 0.0, fx - (i + 1)) * cell  # distance from the query to cell i's slab
+        for j in range(max(cj - 1, 0), min(cj + 2, Y)):
+            gy = max(j - fy, 0.0, fy - (j + 1)) * cell
+            row = (i * Y + j) * Z
+            for k in range(max(ck - 1, 0), min(ck + 2, Z)):
+                if i == ci and j == cj and k == ck:
+                    continue
+                gz = max(k - fz, 0.0, fz - (k + 1)) * cell
+                if gx * gx + gy * gy + gz * gz < best:
+                    best, found = _nearest_in_cell(qx, qy, qz, points, cell_start[row + k], cell_start[row + k + 1], best, found)
+    return best, found
+
+
+@numba.njit(cache=True, nogil=True)
 def nearest_within_into(queries: np.ndarray, points: np.ndarray, cell_start: np.ndarray, dims: np.ndarray, origin: np.ndarray, cell: float, radius: float, dist: np.ndarray, index: np.ndarray) -> None:
     """Nearest of ``points`` strictly closer than ``radius`` to each query, among the 27 cells around the query's.
 
     The points are sorted by cell (cells of ``cell`` >= ``radius`` metres, raster order with the last axis
     fastest); cell c's points are ``points[cell_start[c]:cell_start[c + 1]]``. The query's own cell is searched
-    first, and a neighbouring cell only when its box is nearer than the best point so far. Squared distances
+    first, and a neighbouring cell only when its box is nearer than the best point so far (:func:`_nearest_within`,
+    which :func:`point_to_plane_system_into` searches with too). Squared distances
     are summed in float64 over the axes in order, as ``scipy.spatial.cKDTree`` does, so the point found is the
     tree's.
 
@@ -614,32 +644,13 @@ def nearest_within_into(queries: np.ndarray, points: np.ndarray, cell_start: np.
         dist: (M,) float64 out: the distance, inf where there is none within ``radius``.
         index: (M,) int64 out: the row in ``points``, N where there is none.
     """
-    X, Y, Z = dims[0], dims[1], dims[2]
     bound = radius * radius
     for m in range(queries.shape[0]):
         qx, qy, qz = queries[m, 0], queries[m, 1], queries[m, 2]
-        best = bound
-        found = points.shape[0]
+        best, found = bound, -1
         if np.isfinite(qx) and np.isfinite(qy) and np.isfinite(qz):
-            fx = (qx - origin[0]) / cell
-            fy = (qy - origin[1]) / cell
-            fz = (qz - origin[2]) / cell
-            ci, cj, ck = int(np.floor(fx)), int(np.floor(fy)), int(np.floor(fz))
-            if 0 <= ci < X and 0 <= cj < Y and 0 <= ck < Z:
-                c = (ci * Y + cj) * Z + ck
-                best, found = _nearest_in_cell(qx, qy, qz, points, cell_start[c], cell_start[c + 1], best, found)
-            for i in range(max(ci - 1, 0), min(ci + 2, X)):
-                gx = max(i - fx, 0.0, fx - (i + 1)) * cell  # distance from the query to cell i's slab
-                for j in range(max(cj - 1, 0), min(cj + 2, Y)):
-                    gy = max(j - fy, 0.0, fy - (j + 1)) * cell
-                    row = (i * Y + j) * Z
-                    for k in range(max(ck - 1, 0), min(ck + 2, Z)):
-                        if i == ci and j == cj and k == ck:
-                            continue
-                        gz = max(k - fz, 0.0, fz - (k + 1)) * cell
-                        if gx * gx + gy * gy + gz * gz < best:
-                            best, found = _nearest_in_cell(qx, qy, qz, points, cell_start[row + k], cell_start[row + k + 1], best, found)
-        if found < points.shape[0]:
+            best, found = _nearest_within(qx, qy, qz, points, cell_start, dims, origin, cell, bound)
+        if found >= 0:
             dist[m] = np.sqrt(best)
             index[m] = found
         else:
@@ -652,7 +663,7 @@ def point_to_plane_system_into(source: np.ndarray, pose: np.ndarray, points: np.
     """One Gauss-Newton step's normal equations of robust point-to-plane ICP, in one pass over the points.
 
     Each source point moved by ``pose`` is matched to its nearest target point closer than ``radius`` (the
-    search of :func:`nearest_within_into`); a match with residual ``r = (p - q) . n`` adds ``w J^T J`` to ``A``
+    search of :func:`nearest_within_into`, :func:`_nearest_within`); a match with residual ``r = (p - q) . n`` adds ``w J^T J`` to ``A``
     and ``-w J r`` to ``b``, with ``J = [p x n, n]`` (the derivative for a left perturbation (omega, t)) and
     the Huber weight ``w = 1`` for ``|r| <= huber``, else ``huber / |r|``.
 
@@ -669,7 +680,6 @@ def point_to_plane_system_into(source: np.ndarray, pose: np.ndarray, points: np.
     Returns:
         The number of source points with a match.
     """
-    X, Y, Z = dims[0], dims[1], dims[2]
     bound = radius * radius
     A[:] = 0.0
     b[:] = 0.0
@@ -682,26 +692,7 @@ def point_to_plane_system_into(source: np.ndarray, pose: np.ndarray, points: np.
         qz = pose[2, 0] * sx + pose[2, 1] * sy + pose[2, 2] * sz + pose[2, 3]
         if not (np.isfinite(qx) and np.isfinite(qy) and np.isfinite(qz)):
             continue
-        best = bound
-        found = -1
-        fx = (qx - origin[0]) / cell
-        fy = (qy - origin[1]) / cell
-        fz = (qz - origin[2]) / cell
-        ci, cj, ck = int(np.floor(fx)), int(np.floor(fy)), int(np.floor(fz))
-        if 0 <= ci < X and 0 <= cj < Y and 0 <= ck < Z:
-            c = (ci * Y + cj) * Z + ck
-            best, found = _nearest_in_cell(qx, qy, qz, points, cell_start[c], cell_start[c + 1], best, found)
-        for i in range(max(ci - 1, 0), min(ci + 2, X)):
-            gx = max(i - fx, 0.0, fx - (i + 1)) * cell
-            for j in range(max(cj - 1, 0), min(cj + 2, Y)):
-                gy = max(j - fy, 0.0, fy - (j + 1)) * cell
-                row = (i * Y + j) * Z
-                for k in range(max(ck - 1, 0), min(ck + 2, Z)):
-                    if i == ci and j == cj and k == ck:
-                        continue
-                    gz = max(k - fz, 0.0, fz - (k + 1)) * cell
-                    if gx * gx + gy * gy + gz * gz < best:
-                        best, found = _nearest_in_cell(qx, qy, qz, points, cell_start[row + k], cell_start[row + k + 1], best, found)
+        best, found = _nearest_within(qx, qy, qz, points, cell_start, dims, origin, cell, bound)
         if found < 0:
             continue
         matches += 1
