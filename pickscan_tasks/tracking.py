@@ -999,12 +999,33 @@ class GeometricTracker:
         n_near, n_behind = int(near.sum()), int(behind.sum())
         if n_near < p.min_mask_px or n_near < p.presence_fraction * (n_near + n_behind):
             return None, n_behind >= p.min_mask_px
-        # missing depth (dark, shiny or grazing surfaces) inside the silhouette or enclosed by the mask is the object's
+        # missing depth (dark, shiny or grazing surfaces) inside the silhouette or enclosed by the mask is the object's,
+        # unless it is a hole in something standing in front of it: bordered more by that than by the object's surface
         no_depth = ~np.isfinite(view.points[..., 2]) & ~view.arm
         filled = ndimage.binary_fill_holes(near)
+        holes = no_depth & (np.isfinite(view.rendered) | filled)
         out = np.zeros((video.h, video.w), bool)
-        out[view.box] = near | (no_depth & (np.isfinite(view.rendered) | filled))
+        out[view.box] = near | (holes & ~self._occluder_holes(view, holes, near))
         return out, False
+
+    def _occluder_holes(self, view: _View, holes: np.ndarray, near: np.ndarray) -> np.ndarray:
+        """The pixels of ``holes`` (crop, bool: no depth within the silhouette) in 8-connected pieces whose outline
+        touches more pixels of the silhouette in front of the rendered surface (by more than
+        ``surface_tolerance_m``, not arm) than of the object's surface ``near``: the depth lost on an occluder (clutter s0's soup can, in front of the
+        brick resting behind it, whose silhouette spans the can's dark print)."""
+        z = view.points[..., 2]
+        with np.errstate(invalid="ignore"):
+            front = np.isfinite(view.rendered) & np.isfinite(z) & ~view.arm & (z < view.rendered - self.params.surface_tolerance_m)
+        if not front.any() or not holes.any():
+            return np.zeros_like(holes)
+        n, labels = cv2.connectedComponents(holes.astype(np.uint8), connectivity=8)
+        ring = dilate_square(holes, 1) & ~holes
+        grown = cv2.dilate(labels.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int64)  # a ring pixel's piece (the largest label beside it)
+        by_front = np.bincount(grown[ring & front], minlength=n)
+        by_near = np.bincount(grown[ring & near], minlength=n)
+        occluder = by_front > by_near
+        occluder[0] = False
+        return occluder[labels]
 
     def _at_hand_depth(self, frame: Frame, hand: np.ndarray) -> np.ndarray | None:
         """(h,w) bool: pixels within ``held_depth_m`` in depth of the median depth of the ``hand`` pixels (what the

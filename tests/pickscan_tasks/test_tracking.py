@@ -793,3 +793,26 @@ def test_orthonormalised_poses_survive_constant_velocity_chains():
     flipped[:3, 0] *= -1
     assert np.linalg.det(orthonormalised(flipped)[:3, :3]) == pytest.approx(1.0)
     np.testing.assert_array_equal(orthonormalised(flipped)[:3, 3], [1.0, 2.0, 3.0])
+
+
+def test_holes_in_the_depth_of_an_occluder_are_not_the_objects():
+    """Missing depth inside the silhouette is the object's unless its outline is more occluder than object."""
+    from pickscan_tasks.tracking import _View
+
+    h, w = 12, 16
+    rendered = np.full((h, w), np.inf, np.float32)
+    rendered[2:10, 2:14] = 1.0  # the object's silhouette, 1 m away
+    z = np.full((h, w), 1.0, np.float32)  # its surface where seen
+    z[2:10, 8:14] = 0.8  # the right half is behind an occluder 20 cm in front
+    z[4:7, 10:13] = np.nan  # a hole in the occluder's depth
+    z[4:6, 4:6] = np.nan  # a hole in the object's own depth
+    z[0:2, 6:9] = np.nan  # a hole outside the silhouette, beside it
+    points = np.dstack([np.zeros_like(z), np.zeros_like(z), z])
+    view = _View(box=(slice(0, h), slice(0, w)), K=np.eye(3), rendered=rendered, points=points, arm=np.zeros((h, w), bool), candidate=np.zeros((h, w), bool), moved=np.ones((h, w), bool))
+    near = np.isfinite(rendered) & (np.abs(z - 1.0) <= 0.01)
+    holes = ~np.isfinite(z) & np.isfinite(rendered)
+    occluded = _tracker()._occluder_holes(view, holes, near)
+    assert occluded[4:7, 10:13].all() and occluded.sum() == 9  # only the occluder's hole
+    # with nothing in front, no hole is taken away
+    view.points = np.dstack([np.zeros_like(z), np.zeros_like(z), np.where(np.isfinite(z), 1.0, np.nan).astype(np.float32)])
+    assert not _tracker()._occluder_holes(view, holes, np.isfinite(rendered) & np.isfinite(view.points[..., 2])).any()
