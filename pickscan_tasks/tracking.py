@@ -1156,15 +1156,19 @@ class GeometricTracker:
                     if gone and t != seed.best_frame:
                         # the seed says where the object is in its best frame, whatever the depth behind it
                         poses[t] = np.nan
+                    tracked = mask is not None
                     mask = self._with_candidate(frame, mask)
                     held = self._held(frame, colours) if colours is not None else None
                     if held is not None:
                         mask = held if mask is None else mask | held
-                    if mask is None:
-                        # neither pose nor candidate: the detected span can start before the lift and end after
-                        # the put-down, so the object may still (already) rest in its place; the place's mask is
-                        # empty when the depth sees through it
-                        mask = self._rest_mask(video, frame, before if t < seed.best_frame else after)[0]
+                    if not tracked:
+                        # no pose: the detected span can start before the lift and end after the put-down, so
+                        # the object may still (already) rest in its place, and the blob at the fingertips is then
+                        # the next object the hand reaches for (clutter s0: the mug, after the brick was put down);
+                        # the place's mask is empty when the depth sees through it
+                        rest = self._rest_mask(video, frame, before if t < seed.best_frame else after)[0]
+                        if rest is not None and (mask is None or (t != seed.best_frame and (mask & rest).sum() < p.candidate_agreement * mask.sum())):
+                            mask = rest
                 elif span[0] <= t <= span[1] and np.isfinite(poses[t, 0, 0]):
                     # the track's extension beyond the detected span: the object off its places, still tracked
                     mask, gone = self._mask(video, frame, model, poses[t])

@@ -816,3 +816,22 @@ def test_holes_in_the_depth_of_an_occluder_are_not_the_objects():
     # with nothing in front, no hole is taken away
     view.points = np.dstack([np.zeros_like(z), np.zeros_like(z), np.where(np.isfinite(z), 1.0, np.nan).astype(np.float32)])
     assert not _tracker()._occluder_holes(view, holes, np.isfinite(rendered) & np.isfinite(view.points[..., 2])).any()
+
+
+class _ReachingOnScene(_Scene):
+    """The detected span runs 6 frames past the put-down; in them the hand reaches for something else (the
+    candidate is a blob on the wall) and the object, still again, is not moving (no pose from ICP)."""
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        if END < t <= END + 6:
+            f.distance = np.zeros((H, W), np.float16)
+            f.candidate = np.zeros((H, W), bool)
+            f.candidate[:8, :8] = True
+        return f
+
+
+def test_after_the_put_down_the_resting_mask_wins_over_a_candidate_elsewhere():
+    scene = _ReachingOnScene()
+    _, iou = _track(scene, TrackSeed(id=0, start=START, end=END + 6, best_frame=BEST, mask=scene.frame(BEST).candidate), TrackingParams(place_window_s=1.0))
+    assert iou[END + 1 : END + 7].min() >= 0.9  # measured 1.00; 0.00 when the candidate was taken
