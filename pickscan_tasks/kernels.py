@@ -629,10 +629,9 @@ def nearest_within_into(queries: np.ndarray, points: np.ndarray, cell_start: np.
 
     The points are sorted by cell (cells of ``cell`` >= ``radius`` metres, raster order with the last axis
     fastest); cell c's points are ``points[cell_start[c]:cell_start[c + 1]]``. The query's own cell is searched
-    first, and a neighbouring cell only when its box is nearer than the best point so far (:func:`_nearest_within`,
-    which :func:`point_to_plane_system_into` searches with too). Squared distances
-    are summed in float64 over the axes in order, as ``scipy.spatial.cKDTree`` does, so the point found is the
-    tree's.
+    first, and a neighbouring cell only when its box is nearer than the best point so far
+    (:func:`_nearest_within`, which :func:`point_to_plane_system_into` searches with too). Squared distances are
+    summed in float64 over the axes in order, as ``scipy.spatial.cKDTree`` does, so the point found is the tree's.
 
     Args:
         queries: (M,3) float64, rows with a NaN find nothing.
@@ -663,9 +662,9 @@ def point_to_plane_system_into(source: np.ndarray, pose: np.ndarray, points: np.
     """One Gauss-Newton step's normal equations of robust point-to-plane ICP, in one pass over the points.
 
     Each source point moved by ``pose`` is matched to its nearest target point closer than ``radius`` (the
-    search of :func:`nearest_within_into`, :func:`_nearest_within`); a match with residual ``r = (p - q) . n`` adds ``w J^T J`` to ``A``
-    and ``-w J r`` to ``b``, with ``J = [p x n, n]`` (the derivative for a left perturbation (omega, t)) and
-    the Huber weight ``w = 1`` for ``|r| <= huber``, else ``huber / |r|``.
+    search of :func:`nearest_within_into`, :func:`_nearest_within`); a match with residual ``r = (p - q) . n``
+    adds ``w J^T J`` to ``A`` and ``-w J r`` to ``b``, with ``J = [p x n, n]`` (the derivative for a left
+    perturbation (omega, t)) and the Huber weight ``w = 1`` for ``|r| <= huber``, else ``huber / |r|``.
 
     Args:
         source: (N,3) float64 points in the moving frame.
