@@ -999,8 +999,8 @@ class GeometricTracker:
         n_near, n_behind = int(near.sum()), int(behind.sum())
         if n_near < p.min_mask_px or n_near < p.presence_fraction * (n_near + n_behind):
             return None, n_behind >= p.min_mask_px
-        # missing depth (dark, shiny or grazing surfaces) inside the silhouette or enclosed by the mask is the object's,
-        # unless it is a hole in something standing in front of it: bordered more by that than by the object's surface
+        # missing depth (dark, shiny or grazing surfaces) inside the silhouette or enclosed by the mask is the
+        # object's, unless it is a hole in something standing in front of it: bordered more by that than by the object
         no_depth = ~np.isfinite(view.points[..., 2]) & ~view.arm
         filled = ndimage.binary_fill_holes(near)
         holes = no_depth & (np.isfinite(view.rendered) | filled)
@@ -1011,8 +1011,9 @@ class GeometricTracker:
     def _occluder_holes(self, view: _View, holes: np.ndarray, near: np.ndarray) -> np.ndarray:
         """The pixels of ``holes`` (crop, bool: no depth within the silhouette) in 8-connected pieces whose outline
         touches more pixels of the silhouette in front of the rendered surface (by more than
-        ``surface_tolerance_m``, not arm) than of the object's surface ``near``: the depth lost on an occluder (clutter s0's soup can, in front of the
-        brick resting behind it, whose silhouette spans the can's dark print)."""
+        ``surface_tolerance_m``, not arm) than of the object's surface ``near``: the depth lost on an occluder
+        (clutter s0's soup can, in front of the brick resting behind it, whose silhouette spans the can's dark
+        print). An outline pixel beside two pieces counts for the one of the larger label."""
         z = view.points[..., 2]
         with np.errstate(invalid="ignore"):
             front = np.isfinite(view.rendered) & np.isfinite(z) & ~view.arm & (z < view.rendered - self.params.surface_tolerance_m)
@@ -1020,7 +1021,7 @@ class GeometricTracker:
             return np.zeros_like(holes)
         n, labels = cv2.connectedComponents(holes.astype(np.uint8), connectivity=8)
         ring = dilate_square(holes, 1) & ~holes
-        grown = cv2.dilate(labels.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int64)  # a ring pixel's piece (the largest label beside it)
+        grown = cv2.dilate(labels.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int64)  # an outline pixel's piece
         by_front = np.bincount(grown[ring & front], minlength=n)
         by_near = np.bincount(grown[ring & near], minlength=n)
         occluder = by_front > by_near
