@@ -1164,11 +1164,13 @@ class GeometricTracker:
                         mask = held if mask is None else mask | held
                     if not tracked:
                         # no pose: the detected span can start before the lift and end after the put-down, so
-                        # the object may still (already) rest in its place, and the blob at the fingertips is then
-                        # the next object the hand reaches for (clutter s0: the mug, after the brick was put down);
-                        # the place's mask is empty when the depth sees through it
+                        # the object may still (already) rest in its place; the place's mask is empty when the
+                        # depth sees through it. After the put-down the blob at the fingertips can be the next
+                        # object the hand reaches for (clutter s0: the mug, after the brick); before the best frame
+                        # a resting mask disagreeing with the candidate is not trusted over it (lego-grid s0: the
+                        # place before of a brick in a grid of touching bricks bleeds onto its neighbours)
                         rest = self._rest_mask(video, frame, before if t < seed.best_frame else after)[0]
-                        if rest is not None and (mask is None or (t != seed.best_frame and (mask & rest).sum() < p.candidate_agreement * mask.sum())):
+                        if rest is not None and (mask is None or (t > seed.best_frame and (mask & rest).sum() < p.candidate_agreement * mask.sum())):
                             mask = rest
                 elif span[0] <= t <= span[1] and np.isfinite(poses[t, 0, 0]):
                     # the track's extension beyond the detected span: the object off its places, still tracked
