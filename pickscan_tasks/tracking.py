@@ -1162,7 +1162,7 @@ class GeometricTracker:
                     held = self._held(frame, colours) if colours is not None else None
                     if held is not None:
                         mask = held if mask is None else mask | held
-                    if not tracked:
+                    if not tracked and (mask is None or t > seed.best_frame):
                         # no pose: the detected span can start before the lift and end after the put-down, so
                         # the object may still (already) rest in its place; the place's mask is empty when the
                         # depth sees through it. After the put-down the blob at the fingertips can be the next
@@ -1170,7 +1170,7 @@ class GeometricTracker:
                         # a resting mask disagreeing with the candidate is not trusted over it (lego-grid s0: the
                         # place before of a brick in a grid of touching bricks bleeds onto its neighbours)
                         rest = self._rest_mask(video, frame, before if t < seed.best_frame else after)[0]
-                        if rest is not None and (mask is None or (t > seed.best_frame and (mask & rest).sum() < p.candidate_agreement * mask.sum())):
+                        if rest is not None and (mask is None or (mask & rest).sum() < p.candidate_agreement * mask.sum()):
                             mask = rest
                 elif span[0] <= t <= span[1] and np.isfinite(poses[t, 0, 0]):
                     # the track's extension beyond the detected span: the object off its places, still tracked
