@@ -39,7 +39,7 @@ class NearestWithin:
         hi = points.max(axis=0).astype(np.float64) if len(points) else np.zeros(3)
         cell = self.radius
         while True:
-            dims = (np.floor((hi - lo) / cell).astype(np.int64) + 1)
+            dims = np.floor((hi - lo) / cell).astype(np.int64) + 1
             if int(np.prod(dims)) <= MAX_CELLS:
                 break
             cell *= 2
@@ -50,8 +50,9 @@ class NearestWithin:
         #: (N,3) float32, the points sorted by cell
         self.sorted_points = np.ascontiguousarray(points[self.order])
         #: (X*Y*Z+1,) int64: cell c holds ``sorted_points[cell_start[c]:cell_start[c + 1]]``
-        self.cell_start = np.zeros(int(np.prod(dims)) + 1, np.int64)
-        np.cumsum(np.bincount(key, minlength=int(np.prod(dims))), out=self.cell_start[1:])
+        cells = int(np.prod(dims))
+        self.cell_start = np.zeros(cells + 1, np.int64)
+        np.cumsum(np.bincount(key, minlength=cells), out=self.cell_start[1:])
         #: (3,) int64 cells per axis; cell (i,j,k) is c = (i*Y + j)*Z + k
         self.dims = dims
         #: (3,) float64 corner of cell (0,0,0), metres
