@@ -1051,6 +1051,16 @@ class GeometricTracker:
         mask = held_by_colour(frame.rgb, moved, arm, hand, colours, p.held_reach_px, p.colour_min_log_odds)
         return mask if mask.sum() >= p.min_mask_px else None
 
+    def _carried(self, frame: Frame, colours: ColourModel) -> np.ndarray | None:
+        """The mask of an object carried outside the detected span: what the hand holds of its colour
+        (:meth:`_held`), joined by the candidate at the fingertips when most of that is of its colour too (the
+        held pieces can miss it where the fingers part it from the hand's reach); None when neither shows it."""
+        held = self._held(frame, colours)
+        cand = self._with_candidate(frame, None)
+        if cand is None or (colours.score(frame.rgb[cand]) > self.params.colour_min_log_odds).mean() < 0.5:
+            return held
+        return cand if held is None else cand | held
+
     def _hand_colours(self, video: VideoSource, seed: TrackSeed) -> HandColours | None:
         """The colour models that tell the hand from this object (:class:`HandColours`); None without the arm
         step's colour model (the ``gt`` and ``onnx`` backends: nothing is then taken for the hand).
@@ -1183,11 +1193,12 @@ class GeometricTracker:
                     mask, gone = rest_before[t] if t in rest_before else self._rest_mask(video, frame, before if t < seed.start else after)
                     arrived |= t > seed.end and mask is not None
                     carried = left_place < t < seed.start or (seed.end < t <= seed.end + margin and not arrived)
-                    if gone and carried and colours is not None:
+                    if (gone or mask is None) and carried and colours is not None:
                         # off its place just outside the detected span (which can start late and end early):
-                        # in the hand, if a hand holds something of its colour (before it left its place, or
-                        # once it is back, the hand may hold another object of that colour)
-                        mask = self._held(frame, colours)
+                        # in the hand (before it left its place, or once it is back, the hand may hold another
+                        # object of its colour). Not seen in its place counts too: the hand carrying it hides
+                        # the place (paper-1 s0's brick, carried for 145 frames past the detected end)
+                        mask = self._carried(frame, colours)
                 if mask is not None:
                     hand = self._hand(frame, hand_colours)
                     if colours is not None:

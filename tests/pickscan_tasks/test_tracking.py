@@ -818,6 +818,34 @@ def test_holes_in_the_depth_of_an_occluder_are_not_the_objects():
     assert not _tracker()._occluder_holes(view, holes, np.isfinite(rendered) & np.isfinite(view.points[..., 2])).any()
 
 
+class _CarriedApartScene(_CarriedScene):
+    """The carried object is the candidate while it is in the hand (until frame 47); with ``blob`` the
+    candidate after frame 38 is a wall-coloured blob at the top left instead."""
+
+    blob = False
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        f.candidate = self.truth(t) & (START <= t < 47)
+        if self.blob and t > 38:
+            f.candidate = np.zeros((H, W), bool)
+            f.candidate[:8, :8] = True
+        return f
+
+
+def test_a_carried_object_the_held_pieces_miss_is_the_candidate_of_its_colour():
+    # no held piece reaches the hand (held_reach_px=0: none can, the arm is never part of one), so past the
+    # detected end the candidate at the fingertips shows the carried object, when it is of its colour
+    scene = _CarriedApartScene()
+    seed = TrackSeed(id=0, start=START, end=30, best_frame=28, mask=scene.truth(28))
+    params = TrackingParams(place_window_s=2.0, place_guard_s=1.6, extend_s=0.0, held_reach_px=0)
+    masks, iou = _track(scene, seed, params)
+    assert iou[31:45].min() >= 0.9  # measured 1.00; 0.00 when only the held pieces counted
+    scene.blob = True
+    masks, iou = _track(scene, seed, params)
+    assert iou[31:39].min() >= 0.9 and not masks[39:45].any()  # the wall-coloured blob is not taken
+
+
 class _ReachingOnScene(_Scene):
     """The detected span runs 6 frames past the put-down; in them the hand reaches for something else (the
     candidate is a blob on the wall) and the object, still again, is not moving (no pose from ICP)."""
