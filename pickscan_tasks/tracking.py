@@ -1190,14 +1190,14 @@ class GeometricTracker:
                     if mask is None:
                         mask = self._rest_mask(video, frame, before if t < seed.start else after)[0]
                 else:
-                    mask, gone = rest_before[t] if t in rest_before else self._rest_mask(video, frame, before if t < seed.start else after)
+                    mask = (rest_before[t] if t in rest_before else self._rest_mask(video, frame, before if t < seed.start else after))[0]
                     arrived |= t > seed.end and mask is not None
                     carried = left_place < t < seed.start or (seed.end < t <= seed.end + margin and not arrived)
-                    if (gone or mask is None) and carried and colours is not None:
+                    if mask is None and carried and colours is not None:
                         # off its place just outside the detected span (which can start late and end early):
                         # in the hand (before it left its place, or once it is back, the hand may hold another
-                        # object of its colour). Not seen in its place counts too: the hand carrying it hides
-                        # the place (paper-1 s0's brick, carried for 145 frames past the detected end)
+                        # object of its colour), whether its place is seen through or not seen at all (the hand
+                        # carrying it hides the place: paper-1 s0's brick, carried 145 frames past the detected end)
                         mask = self._carried(frame, colours)
                 if mask is not None:
                     hand = self._hand(frame, hand_colours)
