@@ -380,6 +380,18 @@ class TrackingParams(Section):
     candidate_agreement: float = Field(0.5, ge=0, le=1)
     """In an interaction frame the tracked mask joins the candidate mask when it covers this fraction of it."""
 
+    candidate_colour_fraction: float = Field(0.1, ge=0, le=1)
+    """A frame's candidate mask (the moving blob at the fingertips) is this object's only when at least this
+    fraction of its pixels off the arm are of the object's colour (the colour model learnt at the best frame);
+    else the tracker sees no candidate there (0: every candidate is taken). The hand can reach past another
+    object moved earlier, which is then the blob at its fingertips: paper-1 s2's brick, detected 108 frames
+    before its lift, was fitted onto the mustard bottle beside it (215 wrong-object frames, 2900 of a 3860-pixel
+    mask on the bottle; 87 with the gate, on the red mug). On the twelve developer scans, of every third
+    interaction frame, candidates lying mostly on another object had at most 0.1 of their pixels of the
+    tracked object's colour in 61 of 65 frames, candidates lying mostly on the object itself in 29 of about
+    5300. The tracker's ICP keeps every candidate (its targets are the candidate's pixels near the predicted
+    silhouette only, and a candidate mostly of unsegmented arm still holds the object's few)."""
+
     search_margin_px: int = Field(12, ge=0)
     """Pixels around the rendered silhouette searched for the object (the motion from the prediction)."""
 

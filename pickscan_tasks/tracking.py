@@ -727,14 +727,14 @@ class GeometricTracker:
         model.rebuild()
         return model, origin
 
-    def _reacquire(self, video: VideoSource, frame: Frame, model: ObjectModel, last: np.ndarray) -> np.ndarray | None:
+    def _reacquire(self, video: VideoSource, frame: Frame, model: ObjectModel, last: np.ndarray, colours: ColourModel | None) -> np.ndarray | None:
         """After a failed fit inside the interaction: ICP from the last pose moved so that the model's visible
         points' centroid lands on the centroid of the frame's candidate points (the hand moved the object on).
         None without a candidate: the off-scene points near the last pose are then whatever else is off the
         scene there (the hand's unmasked fringe, the table where the object stood), and ICP accepted poses on
         them (paper-1 s0's mug after its release: masks of 4000-7700 table pixels)."""
         p = self.params
-        sel = frame.candidate & ~frame.arm & np.isfinite(frame.depth)
+        sel = self._own_candidate(frame, colours) & ~frame.arm & np.isfinite(frame.depth)
         if sel.sum() < p.min_inliers:
             return None
         obj_to_cam = invert_rigid(frame.camera) @ last
@@ -748,8 +748,9 @@ class GeometricTracker:
         self.stats["reacquired"] = self.stats.get("reacquired", 0) + 1
         return self._fit(video, frame, model, frame.camera @ moved)
 
-    def _follow(self, video: VideoSource, model: ObjectModel, frames: range, poses: np.ndarray, start: np.ndarray) -> None:
-        """Track through ``frames`` (the interaction, in either direction) from pose ``start``, growing the model."""
+    def _follow(self, video: VideoSource, model: ObjectModel, frames: range, poses: np.ndarray, start: np.ndarray, colours: ColourModel | None) -> None:
+        """Track through ``frames`` (the interaction, in either direction) from pose ``start``, growing the model;
+        a lost track is taken up again at the candidates of the object's ``colours`` (:meth:`_own_candidate`)."""
         p = self.params
         prev, before = start, None
         for i, t in enumerate(frames):
@@ -757,7 +758,7 @@ class GeometricTracker:
             predicted = prev if before is None else prev @ invert_rigid(before) @ prev  # constant velocity, world frame
             pose = self._fit(video, frame, model, predicted)
             if pose is None:
-                pose = self._reacquire(video, frame, model, prev)
+                pose = self._reacquire(video, frame, model, prev, colours)
             if pose is None:
                 before = None
                 continue
@@ -797,12 +798,13 @@ class GeometricTracker:
                     break
         return last
 
-    def _candidate_centre(self, video: VideoSource, frames: range) -> np.ndarray | None:
-        """World centroid of the candidate points of the first frames of ``frames`` that have any."""
+    def _candidate_centre(self, video: VideoSource, frames: range, colours: ColourModel | None) -> np.ndarray | None:
+        """World centroid of the candidate points of the first frames of ``frames`` that have any of the object's
+        ``colours`` (:meth:`_own_candidate`)."""
         found = []
         for t in frames:
             f = video.frame(t)
-            sel = f.candidate & ~f.arm & np.isfinite(f.depth)
+            sel = self._own_candidate(f, colours) & ~f.arm & np.isfinite(f.depth)
             if sel.sum() >= self.params.min_mask_px:
                 found.append(camera_points(f.depth, video.K)[sel].astype(np.float64) @ f.camera[:3, :3].T + f.camera[:3, 3])
                 if len(found) == self.params.centre_frames:
@@ -971,13 +973,14 @@ class GeometricTracker:
         out.rebuild()
         return out
 
-    def _with_candidate(self, frame: Frame, mask: np.ndarray | None) -> np.ndarray | None:
-        """An interaction frame's mask: the candidate (the moving blob at the fingertips, arm removed), joined
-        by the tracked model's mask where the two agree (it covers what the candidate misses: parts resting
-        on the hand, missing depth). They disagree when tracking drifted; the candidate is then kept alone."""
+    def _with_candidate(self, frame: Frame, mask: np.ndarray | None, colours: ColourModel | None) -> np.ndarray | None:
+        """An interaction frame's mask: the candidate (the moving blob at the fingertips, arm removed) if it is of
+        the object's ``colours`` (:meth:`_own_candidate`), joined by the tracked model's mask where the two agree
+        (it covers what the candidate misses: parts resting on the hand, missing depth). They disagree when
+        tracking drifted; the candidate is then kept alone."""
         p = self.params
         arm = arm_margin(frame.arm, p.arm_dilation_px)
-        cand = frame.candidate & ~arm
+        cand = self._own_candidate(frame, colours) & ~arm
         at_hand = self._at_hand_depth(frame, fingertip_mask(arm, p.hand_band))
         if at_hand is not None:
             cand &= at_hand
@@ -1056,19 +1059,34 @@ class GeometricTracker:
         (:meth:`_held`), joined by the candidate at the fingertips when most of that is of its colour too (the
         held pieces can miss it where the fingers part it from the hand's reach); None when neither shows it."""
         held = self._held(frame, colours)
-        cand = self._with_candidate(frame, None)
+        cand = self._with_candidate(frame, None, colours)
         if cand is None or (colours.score(frame.rgb[cand]) > self.params.colour_min_log_odds).mean() < 0.5:
             return held
         return cand if held is None else cand | held
 
-    def _hand_colours(self, video: VideoSource, seed: TrackSeed) -> HandColours | None:
+    def _own_candidate(self, frame: Frame, colours: ColourModel | None) -> np.ndarray:
+        """(h,w) bool: the frame's candidate mask when at least ``candidate_colour_fraction`` of its pixels off the
+        arm are of the object's ``colours`` (log-odds above ``colour_min_log_odds``), else none: the blob at the
+        fingertips is then something else the hand reaches past. The whole candidate without ``colours``, and
+        when none of it lies off the arm."""
+        p = self.params
+        candidate = frame.candidate
+        if colours is None or p.candidate_colour_fraction <= 0 or not candidate.any():
+            return candidate
+        own = candidate & ~arm_margin(frame.arm, p.arm_dilation_px)
+        if not own.any() or (colours.score(frame.rgb[own]) > p.colour_min_log_odds).mean() >= p.candidate_colour_fraction:
+            return candidate
+        return np.zeros_like(candidate)
+
+    def _hand_colours(self, video: VideoSource, seed: TrackSeed, colours: ColourModel | None) -> HandColours | None:
         """The colour models that tell the hand from this object (:class:`HandColours`); None without the arm
         step's colour model (the ``gt`` and ``onnx`` backends: nothing is then taken for the hand).
 
-        The hand's samples are the arm mask's pixels within ``hand_reach_px`` of the candidate mask in
-        ``hand_frames`` frames spread over the interaction; the object's are the seed mask's pixels (eroded by a
-        pixel, the arm's neighbourhood left out) that are not arm-coloured (arm log-odds at most
-        ``hand_arm_log_odds``): the seed is a candidate mask, and the fingers the arm mask missed are in it too.
+        The hand's samples are the arm mask's pixels within ``hand_reach_px`` of the candidate mask of the
+        object's ``colours`` (:meth:`_own_candidate`) in ``hand_frames`` frames spread over the interaction; the
+        object's are the seed mask's pixels (eroded by a pixel, the arm's neighbourhood left out) that are not
+        arm-coloured (arm log-odds at most ``hand_arm_log_odds``): the seed is a candidate mask, and the fingers
+        the arm mask missed are in it too.
         """
         p = self.params
         if video.arm_colours is None:
@@ -1079,7 +1097,7 @@ class GeometricTracker:
         hand = []
         for t in np.unique(np.linspace(seed.start, seed.end, p.hand_frames).round().astype(int)):
             f = video.frame(int(t))
-            hand.append(f.rgb[f.arm & dilate_square(f.candidate, p.hand_reach_px)])
+            hand.append(f.rgb[f.arm & dilate_square(self._own_candidate(f, colours), p.hand_reach_px)])
         hand_px = np.concatenate(hand)
         if not own.any() or not len(hand_px):
             return None
@@ -1113,7 +1131,7 @@ class GeometricTracker:
         model, origin = self._seed(video, seed)
         best = video.frame(seed.best_frame)
         colours = learn_object_colours(best.rgb, seed.mask, arm_margin(best.arm, p.arm_dilation_px), (p.colour_gap_px, p.colour_surround_px), p.colour_bins)
-        hand_colours = self._hand_colours(video, seed)
+        hand_colours = self._hand_colours(video, seed, colours)
         before = after = None
         span = (seed.start, seed.end)  # the frames tracked in the hand: the interaction and its extensions
         if origin is not None and len(model):
@@ -1122,8 +1140,8 @@ class GeometricTracker:
             # the places' reach comes from the seed: the grown model can hold hand points far from the object,
             # and a reach that large takes in its neighbours on the table
             radius = float(np.linalg.norm(model.points, axis=1).max()) + p.place_margin_m
-            self._follow(video, model, range(b + 1, seed.end + 1), poses, poses[b])
-            self._follow(video, model, range(b - 1, seed.start - 1, -1), poses, poses[b])
+            self._follow(video, model, range(b + 1, seed.end + 1), poses, poses[b], colours)
+            self._follow(video, model, range(b - 1, seed.start - 1, -1), poses, poses[b], colours)
             window = max(1, int(round(p.place_window_s * video.fps)))
             guard = int(round(p.place_guard_s * video.fps))
             stride = max(1, int(round(video.fps / p.place_fps)))
@@ -1135,8 +1153,8 @@ class GeometricTracker:
                 span = (min(seed.start, first if first is not None else seed.start), max(seed.end, last if last is not None else seed.end))
                 known = np.flatnonzero(np.isfinite(poses[span[0] : span[1] + 1, 0, 0])) + span[0]
             # where the object is at the tracked span's ends: the tracked pose, or the candidates there
-            starts = [poses[known[0], :3, 3] if known.size else None, self._candidate_centre(video, range(seed.start, seed.end + 1))]
-            ends = [poses[known[-1], :3, 3] if known.size else None, self._candidate_centre(video, range(seed.end, seed.start - 1, -1))]
+            starts = [poses[known[0], :3, 3] if known.size else None, self._candidate_centre(video, range(seed.start, seed.end + 1), colours)]
+            ends = [poses[known[-1], :3, 3] if known.size else None, self._candidate_centre(video, range(seed.end, seed.start - 1, -1), colours)]
             lo = max(0, span[0] - guard - window)
             sampled_before = range(lo, max(lo, span[0] - guard), stride)
             before = self._place_before(video, starts, sampled_before, range(span[0] + guard, span[1] + 1, stride), radius + p.place_search_m)
@@ -1168,7 +1186,7 @@ class GeometricTracker:
                         # the seed says where the object is in its best frame, whatever the depth behind it
                         poses[t] = np.nan
                     tracked = mask is not None
-                    mask = self._with_candidate(frame, mask)
+                    mask = self._with_candidate(frame, mask, colours)
                     held = self._held(frame, colours) if colours is not None else None
                     if held is not None:
                         mask = held if mask is None else mask | held

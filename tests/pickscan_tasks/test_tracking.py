@@ -265,7 +265,7 @@ def test_the_hand_is_told_from_the_object_by_colour():
     frame = Frame(depth=None, arm=arm, candidate=candidate, distance=None, camera=None, rgb=rgb)
     seed = TrackSeed(id=0, start=0, end=3, best_frame=1, mask=candidate)
     tracker = _tracker(hand_reach_px=6, hand_arm_log_odds=0.5, hand_log_odds=0.0)
-    colours = tracker._hand_colours(_OneFrameVideo(frame, arm_model), seed)
+    colours = tracker._hand_colours(_OneFrameVideo(frame, arm_model), seed, None)
     hand = tracker._hand(frame, colours)
     expected = np.zeros((H, W), bool)
     expected[22:28, 34:40] = True  # arm-coloured (1.0 > 0.5) and, against the seed's non-arm-coloured pixels, the hand's
@@ -273,7 +273,7 @@ def test_the_hand_is_told_from_the_object_by_colour():
     assert (hand == expected).all()
     # the lit corner is arm-coloured too, but the arm mask never shows it: as much the object's as the hand's (0)
     assert not hand[18:21, 28:31].any()
-    assert tracker._hand_colours(_OneFrameVideo(frame, None), seed) is None  # no arm colour model (gt, onnx)
+    assert tracker._hand_colours(_OneFrameVideo(frame, None), seed, None) is None  # no arm colour model (gt, onnx)
     assert not tracker._hand(frame, None).any()
 
 
@@ -296,9 +296,9 @@ def test_what_the_hand_holds_is_at_the_hands_depth():
     assert (_tracker(arm_dilation_px=0, held_reach_px=2, colour_min_log_odds=0.5, min_mask_px=1, hand_band=1.0, held_depth_m=2.0)._held(f, colours) == truth | wall).all()
     # the candidate blob at the fingertips can take in the unseen wall too: it keeps the hand's depth
     f.candidate = truth | wall
-    assert (tracker._with_candidate(f, None) == truth).all()
+    assert (tracker._with_candidate(f, None, None) == truth).all()
     f.depth = np.where(arm, np.nan, depth).astype(np.float32)  # a hand without depth: nothing to compare with
-    assert (tracker._with_candidate(f, None) == truth | wall).all()
+    assert (tracker._with_candidate(f, None, None) == truth | wall).all()
 
 
 # ------------------------------------------------------------------ resting places from per-point view states
@@ -816,6 +816,30 @@ def test_holes_in_the_depth_of_an_occluder_are_not_the_objects():
     # with nothing in front, no hole is taken away
     view.points = np.dstack([np.zeros_like(z), np.zeros_like(z), np.where(np.isfinite(z), 1.0, np.nan).astype(np.float32)])
     assert not _tracker()._occluder_holes(view, holes, np.isfinite(rendered) & np.isfinite(view.points[..., 2])).any()
+
+
+class _ReachingPastScene(_Scene):
+    """The detected span starts 6 frames before the lift; in them the blob at the fingertips is a green object,
+    moved there earlier (off the initial scene), to the right of the red object still resting in its place."""
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        if START - 6 <= t < START:
+            other = np.zeros((H, W), bool)
+            other[20:28, 52:60] = True
+            f.depth[other], f.distance[other], f.rgb[other] = OBJECT_Z, 0.5, (30, 200, 30)
+            f.candidate = other
+        return f
+
+
+def test_a_candidate_not_of_the_objects_colour_is_not_taken_for_it():
+    scene = _ReachingPastScene()
+    seed = TrackSeed(id=0, start=START - 6, end=END, best_frame=BEST, mask=scene.frame(BEST).candidate)
+    masks, iou = _track(scene, seed, TrackingParams(place_window_s=1.0))
+    assert iou[START - 6 : START].min() >= 0.9  # measured 1.00: the object in its place
+    # taking every candidate, the tracker followed the green one: the mask was on it, not on the object
+    masks, iou = _track(scene, seed, TrackingParams(place_window_s=1.0, candidate_colour_fraction=0.0))
+    assert iou[START - 6 : START].max() == 0.0 and masks[START - 6 : START, 20:28, 52:60].all()
 
 
 class _CarriedApartScene(_CarriedScene):
