@@ -1060,7 +1060,7 @@ class GeometricTracker:
         held pieces can miss it where the fingers part it from the hand's reach); None when neither shows it."""
         held = self._held(frame, colours)
         cand = self._with_candidate(frame, None, colours)
-        if cand is None or (colours.score(frame.rgb[cand]) > self.params.colour_min_log_odds).mean() < 0.5:
+        if cand is None or self._colour_fraction(frame, cand, colours) < 0.5:
             return held
         return cand if held is None else cand | held
 
@@ -1074,9 +1074,14 @@ class GeometricTracker:
         if colours is None or p.candidate_colour_fraction <= 0 or not candidate.any():
             return candidate
         own = candidate & ~arm_margin(frame.arm, p.arm_dilation_px)
-        if not own.any() or (colours.score(frame.rgb[own]) > p.colour_min_log_odds).mean() >= p.candidate_colour_fraction:
+        if not own.any() or self._colour_fraction(frame, own, colours) >= p.candidate_colour_fraction:
             return candidate
         return np.zeros_like(candidate)
+
+    def _colour_fraction(self, frame: Frame, mask: np.ndarray, colours: ColourModel) -> float:
+        """The fraction of the (non-empty) ``mask``'s pixels of the object's ``colours``: log-odds, object vs
+        surroundings, above ``colour_min_log_odds``."""
+        return float((colours.score(frame.rgb[mask]) > self.params.colour_min_log_odds).mean())
 
     def _hand_colours(self, video: VideoSource, seed: TrackSeed, colours: ColourModel | None) -> HandColours | None:
         """The colour models that tell the hand from this object (:class:`HandColours`); None without the arm
