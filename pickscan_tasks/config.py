@@ -609,6 +609,13 @@ class TrackingParams(Section):
     """The hand's pixels are looked for within this many pixels of the arm mask (square kernel; skin-coloured
     things elsewhere stay)."""
 
+    close_px: int = Field(2, ge=0)
+    """Each frame's final mask is closed by a square of side 2 * this + 1 (0: not closed). The mask is pieced
+    together (the model's surface, the candidate, the colour growth, minus the hand and the arm's specks on
+    the object) and keeps slits and pin holes between its pieces: on the twelve scans' masks at 2f9fae1, closing
+    them raised the interaction IoU over the 33 objects from 0.768 to 0.784 and the visible from 0.834 to 0.841
+    (every fifth frame; a 3x3 square 0.778 / 0.839, 7x7 0.777 / 0.837, opening 3x3 0.740 / 0.820)."""
+
     held_margin_s: float = Field(10.0, ge=0)
     """Within this many seconds outside the detected interaction, a frame whose resting place is seen through
     takes the held pieces too, between the last frame that sees the object in its place before the

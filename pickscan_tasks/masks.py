@@ -1,5 +1,6 @@
 """Per-frame mask operations shared by several steps: the overlap of masks (best-frame stability and the
-evaluation alike) and the arm's margin (candidates and tracking).
+evaluation alike), the arm's margin (candidates and tracking) and the closing of a mask's narrow gaps
+(tracking).
 
 Its own module so that the processing steps that use it do not import the evaluation measures: a step's cache
 fingerprint covers the code it imports (:func:`pickscan_tasks.common.code_fingerprint`).
@@ -25,6 +26,18 @@ def dilate_square(mask: np.ndarray, px: int) -> np.ndarray:
     if px <= 0:
         return mask
     return cv2.dilate(mask.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)).astype(bool)
+
+
+def close_square(mask: np.ndarray, px: int) -> np.ndarray:
+    """(h,w) bool: ``mask`` closed by a (2 px + 1)-square (dilated, then eroded): gaps and holes narrower than
+    the square are filled, the outline elsewhere stays where it is; ``mask`` itself when ``px`` <= 0. Outside
+    the image is background: a slit between the mask and the image's edge stays open (OpenCV's default border
+    would fill it), a mask touching the edge keeps its pixels there."""
+    if px <= 0:
+        return mask
+    kernel = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
+    padded = cv2.copyMakeBorder(np.ascontiguousarray(mask, dtype=bool).view(np.uint8), px, px, px, px, cv2.BORDER_CONSTANT, value=0)
+    return cv2.morphologyEx(padded, cv2.MORPH_CLOSE, kernel)[px:-px, px:-px].astype(bool)
 
 
 #: Arm specks narrower than this square (pixels) take no margin (:func:`arm_margin`).

@@ -57,7 +57,7 @@ from pickscan_tasks.candidates import fingertip_mask, on_plane
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, run_in_worker_process
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.initial_cloud import DistanceGrid, load_grid
-from pickscan_tasks.masks import arm_margin, dilate_square
+from pickscan_tasks.masks import arm_margin, close_square, dilate_square
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
 from pickscan_tasks.oracle import STEP as ORACLE_STEP
 from storage.geometry import invert_rigid, nearest_pixels, unit_rays
@@ -1229,7 +1229,7 @@ class GeometricTracker:
                         # the object's pixels in that margin from the hand's; never onto what stands in front
                         blocked = frame.arm | hand | in_front_of(mask, frame.depth, p.colour_front_m, p.colour_front_bleed_px)
                         mask = grow_by_colour(mask, frame.rgb, blocked, colours, p.colour_ring_px, p.colour_min_log_odds)
-                    out[t - a] = mask & ~hand
+                    out[t - a] = close_square(mask & ~hand, p.close_px)
                     masked += 1
             write_masks(a, out)
         self._rest_poses(model, poses, span, before, after)

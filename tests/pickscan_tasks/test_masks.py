@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from pickscan_tasks.masks import arm_margin, masks_iou
+from pickscan_tasks.masks import arm_margin, close_square, masks_iou
 
 
 def test_masks_iou_is_nan_where_both_are_empty():
@@ -32,3 +32,26 @@ def test_arm_margin_bands_the_arms_body_and_not_its_specks():
 
 def test_arm_margin_of_an_empty_mask_is_empty():
     assert not arm_margin(np.zeros((5, 5), bool), 3).any()
+
+
+def test_close_square_fills_slits_narrower_than_its_square_and_keeps_wider_gaps():
+    mask = np.zeros((12, 20), bool)
+    mask[3:9, 2:6] = True
+    mask[3:9, 7:11] = True  # a slit one pixel wide (column 6) between two pieces
+    mask[3:9, 17:20] = True  # a gap six pixels wide (columns 11-16), the last piece touching the right edge
+    mask[5, 3] = False  # a pin hole
+    out = close_square(mask, 2)  # a 5x5 square
+    expected = mask.copy()
+    expected[3:9, 6] = True
+    expected[5, 3] = True
+    np.testing.assert_array_equal(out, expected)  # the pieces' outlines and the edge-touching piece unchanged
+    np.testing.assert_array_equal(close_square(mask, 0), mask)
+
+
+def test_close_square_treats_outside_the_image_as_background():
+    mask = np.zeros((8, 8), bool)
+    mask[2:6, 1:5] = True  # one column (0) between the mask and the image's left edge
+    np.testing.assert_array_equal(close_square(mask, 2), mask)  # the slit at the edge stays open
+    edge = np.zeros((8, 8), bool)
+    edge[0:4, 0:4] = True  # the corner square touches two edges
+    np.testing.assert_array_equal(close_square(edge, 2), edge)
