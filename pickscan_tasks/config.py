@@ -610,11 +610,14 @@ class TrackingParams(Section):
     things elsewhere stay)."""
 
     close_px: int = Field(2, ge=0)
-    """Each frame's final mask is closed by a square of side 2 * this + 1 (0: not closed). The mask is pieced
-    together (the model's surface, the candidate, the colour growth, minus the hand and the arm's specks on
-    the object) and keeps slits and pin holes between its pieces: on the twelve scans' masks at 2f9fae1, closing
-    them raised the interaction IoU over the 33 objects from 0.768 to 0.784 and the visible from 0.834 to 0.841
-    (every fifth frame; a 3x3 square 0.778 / 0.839, 7x7 0.777 / 0.837, opening 3x3 0.740 / 0.820)."""
+    """Each frame's final mask is closed by a square of side 2 * this + 1 (0: not closed), the closing adding
+    only pixels off the initial scene (moved, or without depth). The mask is pieced together (the model's
+    surface, the candidate, the colour growth, less the hand and the arm's specks on the object) and keeps
+    slits and pin holes between its pieces. On 2f9fae1's stored masks of the twelve scans' 33 objects (every
+    fifth frame), interaction / visible IoU 0.768 / 0.834 -> 0.787 / 0.842; closing everywhere 0.784 / 0.841,
+    but lego-grid s0's blue brick, whose resting place bleeds onto the bricks beside it, then contained the
+    white one (containment 0.59 -> 0.85, suppressed; 0.60 with the closing off the scene, threshold 0.6); a
+    3x3 square 0.778 / 0.839 and 7x7 0.777 / 0.837 (everywhere), opening by 3x3 0.740 / 0.820."""
 
     held_margin_s: float = Field(10.0, ge=0)
     """Within this many seconds outside the detected interaction, a frame whose resting place is seen through

@@ -1229,7 +1229,12 @@ class GeometricTracker:
                         # the object's pixels in that margin from the hand's; never onto what stands in front
                         blocked = frame.arm | hand | in_front_of(mask, frame.depth, p.colour_front_m, p.colour_front_bleed_px)
                         mask = grow_by_colour(mask, frame.rgb, blocked, colours, p.colour_ring_px, p.colour_min_log_odds)
-                    out[t - a] = close_square(mask & ~hand, p.close_px)
+                    mask = mask & ~hand
+                    # slits and pin holes between the mask's pieces, only where nothing stands where the initial
+                    # scene was seen: an object still in its place has neighbours resting beside it (a brick in
+                    # a grid of bricks, whose gaps a closing would bridge)
+                    off_scene = ~(np.asarray(frame.distance, np.float32) < self.rho_m)
+                    out[t - a] = mask | (close_square(mask, p.close_px) & off_scene)
                     masked += 1
             write_masks(a, out)
         self._rest_poses(model, poses, span, before, after)
