@@ -609,15 +609,19 @@ class TrackingParams(Section):
     """The hand's pixels are looked for within this many pixels of the arm mask (square kernel; skin-coloured
     things elsewhere stay)."""
 
+    moved_fraction: float = Field(0.5, ge=0)
+    """A frame's mask is of a moved object (in the hand, or put down elsewhere) when at least this fraction of its
+    pixels is off the initial scene (moved, or without depth). Then the mask is closed (``close_px``), and in the
+    frames tracked in the hand the colour growth takes no pixel of the initial scene farther than
+    ``colour_front_bleed_px`` from the mask (paper-2 s0: the sugar box resting beside the tomato can in the
+    hand; not once it is put down: a low object's pixels near the table are within ``moving.rho_m`` of the
+    scene). Above 1: never."""
+
     close_px: int = Field(2, ge=0)
-    """Each frame's final mask is closed by a square of side 2 * this + 1 (0: not closed), the closing adding
-    only pixels off the initial scene (moved, or without depth). The mask is pieced together (the model's
-    surface, the candidate, the colour growth, less the hand and the arm's specks on the object) and keeps
-    slits and pin holes between its pieces. On 2f9fae1's stored masks of the twelve scans' 33 objects (every
-    fifth frame), interaction / visible IoU 0.768 / 0.834 -> 0.787 / 0.842; closing everywhere 0.784 / 0.841,
-    but lego-grid s0's blue brick, whose resting place bleeds onto the bricks beside it, then contained the
-    white one (containment 0.59 -> 0.85, suppressed; 0.60 with the closing off the scene, threshold 0.6); a
-    3x3 square 0.778 / 0.839 and 7x7 0.777 / 0.837 (everywhere), opening by 3x3 0.740 / 0.820."""
+    """A moved object's mask (``moved_fraction``) is closed by a square of side 2 * this + 1 (0: not closed), the
+    closing adding only pixels off the initial scene. The mask is pieced together (the model's surface, the
+    candidate, the colour growth, less the hand and the arm's specks on the object) and keeps slits and pin
+    holes between its pieces."""
 
     held_margin_s: float = Field(10.0, ge=0)
     """Within this many seconds outside the detected interaction, a frame whose resting place is seen through

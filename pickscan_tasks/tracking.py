@@ -1224,17 +1224,26 @@ class GeometricTracker:
                         mask = self._carried(frame, colours)
                 if mask is not None:
                     hand = self._hand(frame, hand_colours)
+                    off_scene = ~(np.asarray(frame.distance, np.float32) < self.rho_m)  # moved, or no depth
+                    # the object is off its place (in the hand, or put down elsewhere) when most of its mask is
+                    # off the initial scene; what is still where the static phase saw it is then something else
+                    moved = bool(off_scene[mask].mean() >= p.moved_fraction) if mask.any() else False
+                    in_hand = min(span[0], seed.start) <= t <= max(span[1], seed.end)
                     if colours is not None:
                         # up to the arm itself: the depth steps keep a dilated margin from it, colour can tell
-                        # the object's pixels in that margin from the hand's; never onto what stands in front
+                        # the object's pixels in that margin from the hand's; never onto what stands in front,
+                        # nor, in the hand, onto the resting things beside it (but within its outline's bleed);
+                        # put down, the object's own pixels near the table are within rho of the scene
                         blocked = frame.arm | hand | in_front_of(mask, frame.depth, p.colour_front_m, p.colour_front_bleed_px)
+                        if moved and in_hand:
+                            blocked |= ~off_scene & ~dilate_square(mask, p.colour_front_bleed_px)
                         mask = grow_by_colour(mask, frame.rgb, blocked, colours, p.colour_ring_px, p.colour_min_log_odds)
                     mask = mask & ~hand
-                    # slits and pin holes between the mask's pieces, only where nothing stands where the initial
-                    # scene was seen: an object still in its place has neighbours resting beside it (a brick in
-                    # a grid of bricks, whose gaps a closing would bridge)
-                    off_scene = ~(np.asarray(frame.distance, np.float32) < self.rho_m)
-                    out[t - a] = mask | (close_square(mask, p.close_px) & off_scene)
+                    if moved:
+                        # slits and pin holes between the moved mask's pieces, filled off the scene: a resting
+                        # object's neighbours are on it (a brick in a grid), and what passes in front is off it
+                        mask |= close_square(mask, p.close_px) & off_scene
+                    out[t - a] = mask
                     masked += 1
             write_masks(a, out)
         self._rest_poses(model, poses, span, before, after)

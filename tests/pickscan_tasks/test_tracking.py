@@ -887,3 +887,40 @@ def test_after_the_put_down_the_resting_mask_wins_over_a_candidate_elsewhere():
     scene = _ReachingOnScene()
     _, iou = _track(scene, TrackSeed(id=0, start=START, end=END + 6, best_frame=BEST, mask=scene.frame(BEST).candidate), TrackingParams(place_window_s=1.0))
     assert iou[END + 1 : END + 7].min() >= 0.9  # measured 1.00; 0.00 when the candidate was taken
+
+
+class _RestingNeighbourScene(_Scene):
+    """A slab of the object's colour, 8 cm wide, rests on the initial scene beside the object's path through the
+    air: its left edge on the object's right edge, at the object's depth, level with it at the best frame."""
+
+    level = -_object_offset(BEST)
+
+    def neighbour(self, t: int) -> np.ndarray:
+        x, y = self.plane_xy(t)
+        return (x > SQUARE) & (x <= SQUARE + 0.08) & (np.abs(y - self.level) <= SQUARE)
+
+    def scene_distance(self, points: np.ndarray) -> np.ndarray:
+        x, y, z = points.T
+        to_neighbour = np.linalg.norm(np.stack([np.maximum(np.abs(x - SQUARE - 0.04) - 0.04, 0), np.maximum(np.abs(y - self.level) - SQUARE, 0), z - OBJECT_Z]), axis=0)
+        return np.minimum(super().scene_distance(points), to_neighbour)
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        beside = self.neighbour(t) & ~self.truth(t)
+        f.depth[beside] = OBJECT_Z
+        f.rgb[beside] = OBJECT_RGB
+        return f
+
+
+def test_a_held_objects_colour_growth_leaves_a_resting_neighbour_of_its_colour():
+    scene = _RestingNeighbourScene()
+    seed = TrackSeed(id=0, start=START, end=END, best_frame=BEST, mask=scene.frame(BEST).candidate)
+    beside = list(range(BEST - 2, BEST + 3))  # carried past the neighbour
+    rows = int(scene.truth(BEST).any(axis=1).sum())
+    masks, iou = _track(scene, seed, TrackingParams())
+    # the held object's mask is off the initial scene: the growth takes only the bleed of its outline (3 px),
+    # beside the column the model's surface tolerance reaches (measured 4 columns, IoU 0.75)
+    assert max((masks[t] & scene.neighbour(t)).sum() for t in beside) <= 4 * rows and iou[beside].min() >= 0.7
+    masks, iou = _track(scene, seed, TrackingParams(moved_fraction=2.0))
+    # never taken for moved, the growth takes the whole neighbour, 10 columns (measured IoU 0.55)
+    assert min((masks[t] & scene.neighbour(t)).sum() for t in beside) > 8 * rows and iou[beside].max() < 0.6
