@@ -27,7 +27,9 @@ The object is rigid, the camera poses are known and the object only moves while 
 * **boundary**: depth alone misses the outline (mixed depth at the silhouette), the parts close to the table
   and pixels without depth (dark or shiny surfaces); a colour model of the object against its surroundings,
   learnt at the best frame, adds the object-coloured pixels next to each mask, but not those well in front
-  of it (something of the object's colour carried past).
+  of it (something of the object's colour carried past), nor, while the object is in the hand and off its
+  place, those where the initial scene was seen (what rests beside it); a moved object's mask is closed into
+  the pixels off the initial scene (the slits between the mask's pieces).
 
 Pure functions and small classes on numpy arrays; the store is read through :class:`VideoSource`.
 Conventions: metres; OpenCV camera axes; poses are 4x4, camera-to-world for the camera and
