@@ -623,6 +623,10 @@ class TrackingParams(Section):
     candidate, the colour growth, less the hand and the arm's specks on the object) and keeps slits and pin
     holes between its pieces."""
 
+    fill_dropouts: bool = True
+    """A pixel that a frame's mask lacks but the masks of the frames before and after both hold joins it (a piece
+    lost for one frame: a fit or a candidate missed, the growth stopped)."""
+
     held_margin_s: float = Field(10.0, ge=0)
     """Within this many seconds outside the detected interaction, a frame whose resting place is seen through
     takes the held pieces too, between the last frame that sees the object in its place before the

@@ -1,6 +1,6 @@
 """Per-frame mask operations shared by several steps: the overlap of masks (best-frame stability and the
-evaluation alike), the arm's margin (candidates and tracking) and the closing of a mask's narrow gaps
-(tracking).
+evaluation alike), the arm's margin (candidates and tracking), the closing of a mask's narrow gaps and the
+filling of its one-frame dropouts (tracking).
 
 Its own module so that the processing steps that use it do not import the evaluation measures: a step's cache
 fingerprint covers the code it imports (:func:`pickscan_tasks.common.code_fingerprint`).
@@ -38,6 +38,15 @@ def close_square(mask: np.ndarray, px: int) -> np.ndarray:
     kernel = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
     padded = cv2.copyMakeBorder(np.ascontiguousarray(mask, dtype=bool).view(np.uint8), px, px, px, px, cv2.BORDER_CONSTANT, value=0)
     return cv2.morphologyEx(padded, cv2.MORPH_CLOSE, kernel)[px:-px, px:-px].astype(bool)
+
+
+def fill_dropouts(masks: np.ndarray, before: np.ndarray | None, after: np.ndarray | None) -> np.ndarray:
+    """(n,h,w) bool: each frame of ``masks`` joined by the pixels that both its neighbours have (a pixel missing
+    for one frame only). The first frame's earlier neighbour is ``before`` and the last's later one is ``after``
+    ((h,w) bool, or None: that frame is not filled)."""
+    prev = np.concatenate([masks[:1] if before is None else before[None], masks[:-1]])
+    nxt = np.concatenate([masks[1:], masks[-1:] if after is None else after[None]])
+    return masks | (prev & nxt)  # without a neighbour an end frame is its own: nothing joins it
 
 
 #: Arm specks narrower than this square (pixels) take no margin (:func:`arm_margin`).

@@ -59,7 +59,7 @@ from pickscan_tasks.candidates import fingertip_mask, on_plane
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, run_in_worker_process
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.initial_cloud import DistanceGrid, load_grid
-from pickscan_tasks.masks import arm_margin, close_square, dilate_square
+from pickscan_tasks.masks import arm_margin, close_square, dilate_square, fill_dropouts
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
 from pickscan_tasks.oracle import STEP as ORACLE_STEP
 from storage.geometry import invert_rigid, nearest_pixels, unit_rays
@@ -1182,6 +1182,10 @@ class GeometricTracker:
                 break
         left_place = min(rest_before, default=seed.start)
         arrived = False
+        # a chunk's masks are written once the next chunk's first frame is known: a frame's dropouts are filled
+        # from the frames on either side (:func:`fill_dropouts`)
+        held_back: tuple[int, np.ndarray] | None = None
+        before_held: np.ndarray | None = None
         for a in range(0, T, video.chunk):
             z = min(T, a + video.chunk)
             out = np.zeros((z - a, video.h, video.w), bool)
@@ -1247,7 +1251,12 @@ class GeometricTracker:
                         mask |= close_square(mask, p.close_px) & off_scene
                     out[t - a] = mask
                     masked += 1
-            write_masks(a, out)
+            if held_back is not None:
+                write_masks(held_back[0], fill_dropouts(held_back[1], before_held, out[0]) if p.fill_dropouts else held_back[1])
+                before_held = held_back[1][-1]
+            held_back = (a, out)
+        if held_back is not None:
+            write_masks(held_back[0], fill_dropouts(held_back[1], before_held, None) if p.fill_dropouts else held_back[1])
         self._rest_poses(model, poses, span, before, after)
         seconds, cpu = time.perf_counter() - started, time.thread_time() - cpu_started
         self.stats.update(frames=T, seconds=round(seconds, 3), frames_per_s=round(T / max(seconds, 1e-9), 1), cpu_s=round(cpu, 3),

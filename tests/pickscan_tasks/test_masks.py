@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from pickscan_tasks.masks import arm_margin, close_square, masks_iou
+from pickscan_tasks.masks import arm_margin, close_square, fill_dropouts, masks_iou
 
 
 def test_masks_iou_is_nan_where_both_are_empty():
@@ -55,3 +55,25 @@ def test_close_square_treats_outside_the_image_as_background():
     edge = np.zeros((8, 8), bool)
     edge[0:4, 0:4] = True  # the corner square touches two edges
     np.testing.assert_array_equal(close_square(edge, 2), edge)
+
+
+def test_fill_dropouts_joins_what_both_neighbours_hold():
+    masks = np.zeros((4, 1, 4), bool)
+    masks[0, 0, :3] = True  # frame 0: pixels 0-2
+    masks[1, 0, 0] = True  # frame 1 lost pixels 1 and 2 ...
+    masks[2, 0, 1:3] = True  # ... frame 2 lost pixel 0
+    masks[3, 0, 0] = True
+    before = np.array([[False, False, True, True]])
+    after = np.array([[True, False, False, False]])
+    out = fill_dropouts(masks, before, after)
+    expected = masks.copy()
+    expected[0, 0, 3] = False  # pixel 3: before has it, frame 1 does not: nothing joins frame 0 but its own
+    expected[0, 0, 2] = True  # pixel 2 is frame 0's already
+    expected[1, 0, 1:3] = True  # frames 0 and 2 both hold pixels 1-2
+    expected[2, 0, 0] = True  # frames 1 and 3 both hold pixel 0
+    expected[3, 0, :] = masks[3, 0]  # frame 2 and after share nothing
+    np.testing.assert_array_equal(out, expected)
+    # without neighbours the end frames stay as they are
+    ends = fill_dropouts(masks, None, None)
+    np.testing.assert_array_equal(ends[[0, 3]], masks[[0, 3]])
+    np.testing.assert_array_equal(ends[1:3], expected[1:3])
