@@ -1186,6 +1186,11 @@ class GeometricTracker:
         # from the frames on either side (:func:`fill_dropouts`)
         held_back: tuple[int, np.ndarray] | None = None
         before_held: np.ndarray | None = None
+
+        def write_held_back(after: np.ndarray | None) -> None:
+            start, masks = held_back
+            write_masks(start, fill_dropouts(masks, before_held, after) if p.fill_dropouts else masks)
+
         for a in range(0, T, video.chunk):
             z = min(T, a + video.chunk)
             out = np.zeros((z - a, video.h, video.w), bool)
@@ -1234,7 +1239,7 @@ class GeometricTracker:
                     # the object is off its place (in the hand, or put down elsewhere) when most of its mask is
                     # off the initial scene; what is still where the static phase saw it is then something else
                     moved = bool(off_scene[mask].mean() >= p.moved_fraction) if mask.any() else False
-                    in_hand = min(span[0], seed.start) <= t <= max(span[1], seed.end)
+                    in_hand = span[0] <= t <= span[1]  # the span holds the detected interaction
                     if colours is not None:
                         # up to the arm itself: the depth steps keep a dilated margin from it, colour can tell
                         # the object's pixels in that margin from the hand's; never onto what stands in front,
@@ -1252,11 +1257,11 @@ class GeometricTracker:
                     out[t - a] = mask
                     masked += 1
             if held_back is not None:
-                write_masks(held_back[0], fill_dropouts(held_back[1], before_held, out[0]) if p.fill_dropouts else held_back[1])
+                write_held_back(out[0])
                 before_held = held_back[1][-1]
             held_back = (a, out)
         if held_back is not None:
-            write_masks(held_back[0], fill_dropouts(held_back[1], before_held, None) if p.fill_dropouts else held_back[1])
+            write_held_back(None)
         self._rest_poses(model, poses, span, before, after)
         seconds, cpu = time.perf_counter() - started, time.thread_time() - cpu_started
         self.stats.update(frames=T, seconds=round(seconds, 3), frames_per_s=round(T / max(seconds, 1e-9), 1), cpu_s=round(cpu, 3),

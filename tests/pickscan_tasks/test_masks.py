@@ -67,11 +67,9 @@ def test_fill_dropouts_joins_what_both_neighbours_hold():
     after = np.array([[True, False, False, False]])
     out = fill_dropouts(masks, before, after)
     expected = masks.copy()
-    expected[0, 0, 3] = False  # pixel 3: before has it, frame 1 does not: nothing joins frame 0 but its own
-    expected[0, 0, 2] = True  # pixel 2 is frame 0's already
     expected[1, 0, 1:3] = True  # frames 0 and 2 both hold pixels 1-2
     expected[2, 0, 0] = True  # frames 1 and 3 both hold pixel 0
-    expected[3, 0, :] = masks[3, 0]  # frame 2 and after share nothing
+    # frame 0 gains nothing (before holds pixel 3, frame 1 does not), nor frame 3 (frame 2 and after share nothing)
     np.testing.assert_array_equal(out, expected)
     # without neighbours the end frames stay as they are
     ends = fill_dropouts(masks, None, None)
