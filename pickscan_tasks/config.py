@@ -489,6 +489,14 @@ class TrackingParams(Section):
     vanish_margin_m: float = Field(0.02, gt=0)
     """During the interaction the depth must lie this far behind a point of the place before for it to be seen through."""
 
+    height_cap_fraction: float = Field(0.3, ge=0)
+    """``moving.rho_m`` (as the tracker's off-scene distance), ``vanish_margin_m`` and ``place_table_m`` are
+    capped at this fraction of the object's size (the middle principal extent of its model once the
+    interaction is tracked, at least 5 mm): a small object is low. Lego-grid s0's bricks (2x4 and 2x2, 24 mm
+    tall, middle extents 31-32 mm: caps 9 mm) rest mostly within 2 cm of the table and the initial cloud, and
+    lifted, their places are seen through by less than 2 cm; objects of 67 mm and more keep the thresholds
+    (the foam brick's 66 mm, the mug's 101). 0 disables."""
+
     vanish_min_frames: int = Field(2, ge=1)
     """A point of the place before is the object's when this many sampled interaction frames see through it."""
 

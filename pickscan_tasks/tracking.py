@@ -604,6 +604,38 @@ class _View:
     moved: np.ndarray  # (hc,wc) bool: the point is off the initial scene (distance >= rho)
 
 
+def middle_extent(points: np.ndarray) -> float:
+    """The middle principal extent of (N,3) points, metres: the spread between the 5th and 95th percentiles
+    along their second principal axis (a box's second-longest edge; a partial view of one face still shows
+    both of its edges, where the smallest extent would be its depth); 0.0 for fewer than 3 points."""
+    if len(points) < 3:
+        return 0.0
+    centred = points - points.mean(axis=0)
+    _, _, axes = np.linalg.svd(centred, full_matrices=False)
+    along = centred @ axes[1]
+    return float(np.percentile(along, 95) - np.percentile(along, 5))
+
+
+@dataclass(frozen=True)
+class HeightThresholds:
+    """The tracker's distances that an object's height must exceed, metres."""
+
+    off_scene_m: float
+    """A point this far from the initial cloud is off the scene (``moving.rho_m``)."""
+    vanish_m: float
+    """A resting place is seen through when the depth lies this far behind it (``tracking.vanish_margin_m``)."""
+    table_m: float
+    """Resting places hold no point this close to the table's plane (``tracking.place_table_m``)."""
+
+    def capped(self, cap_m: float) -> HeightThresholds:
+        """The thresholds, none above ``cap_m``."""
+        return HeightThresholds(min(self.off_scene_m, cap_m), min(self.vanish_m, cap_m), min(self.table_m, cap_m))
+
+
+#: The lowest cap of :class:`HeightThresholds`, metres: about twice the depth noise at arm's length.
+MIN_HEIGHT_CAP_M = 0.005
+
+
 @dataclass
 class GeometricTracker:
     """The default, weight-free tracker (see the module docstring); implements :class:`MaskTracker`.
@@ -612,11 +644,17 @@ class GeometricTracker:
         params: the tracking section of the configuration.
         rho_m: distance to the initial cloud from which a point is off the scene (``moving.rho_m``).
         stats: filled by :meth:`track`: frames, seconds, ICP frames, model points, mask frames.
+        heights: the distances an object's height must exceed; :meth:`track` caps them at
+            ``params.height_cap_fraction`` of the object's size once the hand has turned it.
     """
 
     params: TrackingParams
     rho_m: float
     stats: dict = field(default_factory=dict)
+    heights: HeightThresholds = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.heights = HeightThresholds(self.rho_m, self.params.vanish_margin_m, self.params.place_table_m)
 
     # ---------------------------------------------------------------- per-frame pieces
     def _view(self, video: VideoSource, frame: Frame, model: ObjectModel, pose: np.ndarray) -> _View | None:
@@ -635,7 +673,7 @@ class GeometricTracker:
             points=camera_points(frame.depth[box], K),
             arm=arm_margin(frame.arm[box], p.arm_dilation_px),
             candidate=frame.candidate[box],
-            moved=np.asarray(frame.distance[box], np.float32) >= self.rho_m,
+            moved=np.asarray(frame.distance[box], np.float32) >= self.heights.off_scene_m,
         )
 
     def _fit(self, video: VideoSource, frame: Frame, model: ObjectModel, pose: np.ndarray) -> np.ndarray | None:
@@ -826,9 +864,9 @@ class GeometricTracker:
             with np.errstate(invalid="ignore"):
                 sel = ~arm_margin(f.arm, p.arm_dilation_px) & (np.linalg.norm(rotated + (t_ - centre).astype(np.float32), axis=-1) <= radius)
             if off_scene:
-                sel &= np.asarray(f.distance, np.float32) >= self.rho_m
+                sel &= np.asarray(f.distance, np.float32) >= self.heights.off_scene_m
             if video.table_plane is not None:
-                sel &= ~on_plane(rotated + t_.astype(np.float32), video.table_plane, p.place_table_m)
+                sel &= ~on_plane(rotated + t_.astype(np.float32), video.table_plane, self.heights.table_m)
             normals = image_normals(pts, sel)
             sel &= _facing(pts, normals, p.min_facing_cos)
             place.add(pts[sel].astype(np.float64) @ R.T + t_, normals[sel].astype(np.float64) @ R.T)
@@ -858,7 +896,7 @@ class GeometricTracker:
 
     def _states(self, video: VideoSource, place: ObjectModel, frames: range) -> np.ndarray:
         """(len(frames), N) int8: how each frame sees each of the place's N world points: 1 on it (depth within
-        ``surface_tolerance_m``), -1 through it (depth more than ``vanish_margin_m`` behind), 0 neither (out of
+        ``surface_tolerance_m``), -1 through it (depth more than ``heights.vanish_m`` behind), 0 neither (out of
         view, behind the arm, no depth, or something in front)."""
         p = self.params
         out = np.zeros((len(frames), len(place)), np.int8)
@@ -870,7 +908,7 @@ class GeometricTracker:
             ok &= ~f.arm[v, u]
             d = f.depth[v, u].astype(np.float64)
             with np.errstate(invalid="ignore"):
-                out[i] = np.where(ok & (d > cam[:, 2] + p.vanish_margin_m), -1, np.where(ok & (np.abs(d - cam[:, 2]) <= p.surface_tolerance_m), 1, 0))
+                out[i] = np.where(ok & (d > cam[:, 2] + self.heights.vanish_m), -1, np.where(ok & (np.abs(d - cam[:, 2]) <= p.surface_tolerance_m), 1, 0))
         return out
 
     def _vanishing(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -935,7 +973,7 @@ class GeometricTracker:
             if c is not None:
                 place = self._place(video, frames, c, reach, off_scene=False)
                 settle = int(np.ceil(self.params.settle_s * video.fps / max(frames.step, 1)))
-                off_scene = video.scene_distance(place.points) >= self.rho_m
+                off_scene = video.scene_distance(place.points) >= self.heights.off_scene_m
                 vanished, strength = self._vanishing(self._states(video, place, during))
                 keep = self._still_there(self._states(video, place, frames), settle, off_scene) & vanished
                 places.append((self._subset(place, keep), c, strength[keep]))
@@ -1049,7 +1087,7 @@ class GeometricTracker:
         arm = arm_margin(frame.arm, p.arm_dilation_px)
         hand = fingertip_mask(arm, p.hand_band)
         with np.errstate(invalid="ignore"):
-            moved = np.asarray(frame.distance, np.float32) >= self.rho_m
+            moved = np.asarray(frame.distance, np.float32) >= self.heights.off_scene_m
         at_hand = self._at_hand_depth(frame, hand)
         if at_hand is not None:
             moved &= at_hand
@@ -1149,6 +1187,10 @@ class GeometricTracker:
             radius = float(np.linalg.norm(model.points, axis=1).max()) + p.place_margin_m
             self._follow(video, model, range(b + 1, seed.end + 1), poses, poses[b], colours)
             self._follow(video, model, range(b - 1, seed.start - 1, -1), poses, poses[b], colours)
+            if p.height_cap_fraction > 0:
+                # a small object is low: a lego brick 24 mm tall rests mostly within rho of the table, and
+                # lifted, its place is seen through by less than vanish_margin_m
+                self.heights = self.heights.capped(max(MIN_HEIGHT_CAP_M, p.height_cap_fraction * middle_extent(model.points)))
             window = max(1, int(round(p.place_window_s * video.fps)))
             guard = int(round(p.place_guard_s * video.fps))
             stride = max(1, int(round(video.fps / p.place_fps)))
@@ -1235,7 +1277,7 @@ class GeometricTracker:
                         mask = self._carried(frame, colours)
                 if mask is not None:
                     hand = self._hand(frame, hand_colours)
-                    off_scene = ~(np.asarray(frame.distance, np.float32) < self.rho_m)  # moved, or no depth
+                    off_scene = ~(np.asarray(frame.distance, np.float32) < self.heights.off_scene_m)  # moved, or no depth
                     # the object is off its place (in the hand, or put down elsewhere) when most of its mask is
                     # off the initial scene; what is still where the static phase saw it is then something else
                     moved = bool(off_scene[mask].mean() >= p.moved_fraction) if mask.any() else False
@@ -1266,7 +1308,7 @@ class GeometricTracker:
         seconds, cpu = time.perf_counter() - started, time.thread_time() - cpu_started
         self.stats.update(frames=T, seconds=round(seconds, 3), frames_per_s=round(T / max(seconds, 1e-9), 1), cpu_s=round(cpu, 3),
                           frames_per_cpu_s=round(T / max(cpu, 1e-9), 1), model_points=len(model), mask_frames=masked,
-                          span=[int(span[0]), int(span[1])], before_points=len(before) if before is not None else 0, after_points=len(after) if after is not None else 0)
+                          off_scene_m=round(self.heights.off_scene_m, 4), span=[int(span[0]), int(span[1])], before_points=len(before) if before is not None else 0, after_points=len(after) if after is not None else 0)
         return poses
 
     def _rest_poses(self, model: ObjectModel, poses: np.ndarray, span: tuple[int, int], before: ObjectModel | None, after: ObjectModel | None) -> None:

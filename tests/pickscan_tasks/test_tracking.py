@@ -924,3 +924,55 @@ def test_a_held_objects_colour_growth_leaves_a_resting_neighbour_of_its_colour()
     masks, iou = _track(scene, seed, TrackingParams(moved_fraction=2.0))
     # never taken for moved, the growth takes the whole neighbour, 10 columns (measured IoU 0.55)
     assert min((masks[t] & scene.neighbour(t)).sum() for t in beside) > 8 * rows and iou[beside].max() < 0.6
+
+
+def test_middle_extent_is_the_second_principal_spread():
+    from pickscan_tasks.tracking import middle_extent
+
+    # a 21 x 11 x 3 grid of points 1 cm apart: principal spreads 20, 10 and 2 cm end to end; each of the 11
+    # middle-axis values 0..10 cm holds 63 of the 693 points (9 %), so the 5th and 95th percentiles are the
+    # end values; 20 stray points (2.8 %) 10 cm beyond the end of that axis fall past the 95th; rotated, moved
+    grid = np.stack(np.meshgrid(np.arange(21) * 0.01, np.arange(11) * 0.01, np.arange(3) * 0.01, indexing="ij"), axis=-1).reshape(-1, 3)
+    stray = np.tile([0.1, 0.2, 0.01], (20, 1))
+    c, s = np.cos(0.7), np.sin(0.7)
+    rotated = np.concatenate([grid, stray]) @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T + [1.0, 2.0, 3.0]
+    assert middle_extent(rotated) == pytest.approx(0.10, abs=1e-9)
+    assert middle_extent(np.zeros((2, 3))) == 0.0
+
+
+def test_height_thresholds_are_capped_one_by_one():
+    from pickscan_tasks.tracking import HeightThresholds
+
+    capped = HeightThresholds(off_scene_m=0.02, vanish_m=0.02, table_m=0.015).capped(0.018)
+    assert (capped.off_scene_m, capped.vanish_m, capped.table_m) == (0.018, 0.018, 0.015)
+
+
+class _LowObjectScene(_Scene):
+    """A small slab, 4 cm square, 1.5 cm in front of the wall: lifted, its place is seen through by 1.5 cm."""
+
+    half, gap = 0.02, 0.015
+
+    def truth(self, t: int) -> np.ndarray:
+        x, y = self.plane_xy(t)
+        return (np.abs(x) <= self.half) & (np.abs(y + _object_offset(t)) <= self.half)
+
+    def scene_distance(self, points: np.ndarray) -> np.ndarray:
+        x, y, z = points.T
+        to_face = np.linalg.norm(np.stack([np.maximum(np.abs(x) - self.half, 0), np.maximum(np.abs(y) - self.half, 0), z - OBJECT_Z]), axis=0)
+        return np.minimum(np.abs(z - OBJECT_Z - self.gap), to_face)
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        f.depth = np.where(self.truth(t), OBJECT_Z, OBJECT_Z + self.gap).astype(np.float32)
+        return f
+
+
+def test_a_small_objects_place_is_seen_through_by_less_than_the_vanish_margin():
+    scene = _LowObjectScene()
+    seed = TrackSeed(id=0, start=START, end=END, best_frame=BEST, mask=scene.frame(BEST).candidate)
+    # the model's middle extent, 3.6 cm (5th-95th percentiles of the 4 cm face), caps the 2 cm margin at 1.1 cm
+    _, iou = _track(scene, seed, TrackingParams(place_window_s=1.0))
+    assert iou[:START].min() >= 0.9  # measured 1.00
+    # uncapped, the place is never seen through: no place before, no mask before the interaction
+    masks, _ = _track(scene, seed, TrackingParams(place_window_s=1.0, height_cap_fraction=0.0))
+    assert not masks[:START].any()
