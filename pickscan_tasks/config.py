@@ -493,7 +493,7 @@ class TrackingParams(Section):
     """``moving.rho_m`` (as the tracker's off-scene distance), ``vanish_margin_m`` and ``place_table_m`` are
     capped at this fraction of the object's size (the middle principal extent of its model once the
     interaction is tracked, at least 5 mm): a small object is low. Lego-grid s0's bricks (2x4 and 2x2, 24 mm
-    tall, middle extents 31-32 mm: caps 9 mm) rest mostly within 2 cm of the table and the initial cloud, and
+    tall, middle extents 31-32 mm: caps 9.3 and 9.7 mm) rest mostly within 2 cm of the table and the initial cloud, and
     lifted, their places are seen through by less than 2 cm; objects of 67 mm and more keep the thresholds
     (the foam brick's 66 mm, the mug's 101). 0 disables."""
 

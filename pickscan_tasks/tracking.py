@@ -18,7 +18,9 @@ The object is rigid, the camera poses are known and the object only moves while 
   put-down). Where the object rested before is learnt from the frames before the span: points near where the
   track starts, last seen on and steady there, that the span's frames see through (vanished). Where it rests
   after: its old place if that is seen on again (put back), else the points off the initial scene, near where
-  the track ends, that appear within seconds of it where the frames before saw room, and stay;
+  the track ends, that appear within seconds of it where the frames before saw room, and stay. A small
+  object is low: the distances its height must exceed (off the initial scene, seen through, above the table)
+  are capped at a fraction of its size once the interaction is tracked (:class:`HeightThresholds`);
 * **mask**: per frame the final model is rendered at the pose (a z-buffer of its points); a pixel is the
   object's when its measured 3D point lies on the model's surface (within ``surface_tolerance_m``) near the
   silhouette and is not arm. Pixels where the depth lies behind the rendered surface are evidence that the
@@ -643,7 +645,8 @@ class GeometricTracker:
     Attributes:
         params: the tracking section of the configuration.
         rho_m: distance to the initial cloud from which a point is off the scene (``moving.rho_m``).
-        stats: filled by :meth:`track`: frames, seconds, ICP frames, model points, mask frames.
+        stats: filled by :meth:`track`: frames, seconds, ICP frames, model points, mask frames, the capped
+            off-scene distance.
         heights: the distances an object's height must exceed; :meth:`track` caps them at
             ``params.height_cap_fraction`` of the object's size once the hand has turned it.
     """
