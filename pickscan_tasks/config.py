@@ -543,6 +543,12 @@ class TrackingParams(Section):
     """The object is absent (empty mask) when its surface pixels are fewer than this fraction of surface plus
     seen-through pixels (depth behind the rendered surface)."""
 
+    small_place_presence_fraction: float = Field(0.5, ge=0, le=1)
+    """A small object's resting place (its heights capped, ``height_cap_fraction``) is asked ``presence_fraction``
+    times 2 cm over the cap, up to this: the surface test's tolerance reaches the surfaces around it (lego-grid
+    s0's bricks: 30-40 px of the neighbours' tops against 70-90 seen through, in the place of the white brick
+    taken away; 141 wrong-object frames at 0.3, 8 at 0.5)."""
+
     min_mask_px: int = Field(15, ge=1)
     """Masks with fewer surface pixels are empty (a sliver at the image border or behind the hand)."""
 

@@ -1034,16 +1034,18 @@ class GeometricTracker:
             return mask
         return cand | mask if (mask & cand).sum() >= p.candidate_agreement * n else cand
 
-    def _mask(self, video: VideoSource, frame: Frame, model: ObjectModel, pose: np.ndarray) -> tuple[np.ndarray | None, bool]:
+    def _mask(self, video: VideoSource, frame: Frame, model: ObjectModel, pose: np.ndarray, presence_fraction: float | None = None) -> tuple[np.ndarray | None, bool]:
         """The mask of ``model`` at ``pose`` in ``frame`` (None when it is empty) and whether the depth sees
-        through where it should be (the object is not there)."""
+        through where it should be (the object is not there): its surface pixels fewer than
+        ``presence_fraction`` (default ``params.presence_fraction``) of surface and seen-through pixels."""
         p = self.params
+        presence = p.presence_fraction if presence_fraction is None else presence_fraction
         view = self._view(video, frame, model, pose)
         if view is None:
             return None, False
         near, behind = self._surface(view, model, invert_rigid(frame.camera) @ pose)
         n_near, n_behind = int(near.sum()), int(behind.sum())
-        if n_near < p.min_mask_px or n_near < p.presence_fraction * (n_near + n_behind):
+        if n_near < p.min_mask_px or n_near < presence * (n_near + n_behind):
             return None, n_behind >= p.min_mask_px
         # missing depth (dark, shiny or grazing surfaces) inside the silhouette or enclosed by the mask is the
         # object's, unless it is a hole in something standing in front of it: bordered more by that than by the object
@@ -1169,7 +1171,11 @@ class GeometricTracker:
         whether the depth sees through the place (the object is not there)."""
         if place is None or not len(place):
             return None, False
-        return self._mask(video, frame, place, np.eye(4))
+        # the surface test's tolerance reaches the surfaces around a small place (a brick's neighbours in a
+        # grid): its presence is asked of more of its pixels, as much more as its heights are capped
+        p = self.params
+        presence = max(p.presence_fraction, min(p.small_place_presence_fraction, p.presence_fraction * (self.rho_m / self.heights.off_scene_m)))
+        return self._mask(video, frame, place, np.eye(4), presence)
 
     def track(self, video: VideoSource, seed: TrackSeed, write_masks: Callable[[int, np.ndarray], None]) -> np.ndarray:
         started, cpu_started = time.perf_counter(), time.thread_time()

@@ -948,22 +948,23 @@ def test_height_thresholds_are_capped_one_by_one():
 
 
 class _LowObjectScene(_Scene):
-    """A small slab, 4 cm square, 1.5 cm in front of the wall: lifted, its place is seen through by 1.5 cm."""
+    """A small slab, 4 cm square, 0.25 m from the camera and 1.5 cm in front of the wall: lifted, its place is
+    seen through by 1.5 cm."""
 
-    half, gap = 0.02, 0.015
+    half, gap, z = 0.02, 0.015, 0.25
 
     def truth(self, t: int) -> np.ndarray:
-        x, y = self.plane_xy(t)
+        x, y = self.plane_xy(t, self.z)
         return (np.abs(x) <= self.half) & (np.abs(y + _object_offset(t)) <= self.half)
 
     def scene_distance(self, points: np.ndarray) -> np.ndarray:
         x, y, z = points.T
-        to_face = np.linalg.norm(np.stack([np.maximum(np.abs(x) - self.half, 0), np.maximum(np.abs(y) - self.half, 0), z - OBJECT_Z]), axis=0)
-        return np.minimum(np.abs(z - OBJECT_Z - self.gap), to_face)
+        to_face = np.linalg.norm(np.stack([np.maximum(np.abs(x) - self.half, 0), np.maximum(np.abs(y) - self.half, 0), z - self.z]), axis=0)
+        return np.minimum(np.abs(z - self.z - self.gap), to_face)
 
     def frame(self, t: int) -> Frame:
         f = super().frame(t)
-        f.depth = np.where(self.truth(t), OBJECT_Z, OBJECT_Z + self.gap).astype(np.float32)
+        f.depth = np.where(self.truth(t), self.z, self.z + self.gap).astype(np.float32)
         return f
 
 
@@ -976,3 +977,37 @@ def test_a_small_objects_place_is_seen_through_by_less_than_the_vanish_margin():
     # uncapped, the place is never seen through: no place before, no mask before the interaction
     masks, _ = _track(scene, seed, TrackingParams(place_window_s=1.0, height_cap_fraction=0.0))
     assert not masks[:START].any()
+
+
+def test_a_small_resting_place_needs_more_of_its_pixels_on_it():
+    from pickscan_tasks.tracking import ObjectModel
+
+    # the place: a 10 cm square of world points at 0.5 m in front of the camera (identity pose); the frame sees
+    # a wall 5 cm behind it, except in the square's left 60 %, where something stands in line with it (the
+    # neighbours of a brick taken from a grid)
+    xs = np.arange(-0.05, 0.05, 0.004)
+    grid = np.stack(np.meshgrid(xs, xs), axis=-1).reshape(-1, 2)
+    place = ObjectModel(0.004, 1)
+    place.add(np.column_stack([grid, np.full(len(grid), 0.5)]), np.tile([0.0, 0.0, -1.0], (len(grid), 1)))
+    place.rebuild()
+    x = (np.arange(W)[None, :].repeat(H, axis=0) - K[0, 2]) / K[0, 0] * 0.5
+    square = (np.abs(x) <= 0.05) & (np.abs((np.arange(H)[:, None] - K[1, 2]) / K[1, 1] * 0.5) <= 0.05)
+    depth = np.where(square & (x < 0.01), 0.5, 0.55).astype(np.float32)
+    frame = Frame(depth=depth, arm=np.zeros((H, W), bool), candidate=np.zeros((H, W), bool), distance=np.zeros((H, W), np.float16), camera=np.eye(4), rgb=None)
+    video = _OneFrameVideo(frame, None)
+    video.K, video.h, video.w = K, H, W
+    # of the rendered place's pixels 84 are on it, 112 seen through (measured): 0.43, presence when uncapped
+    # (presence_fraction 0.3); the mask is the pixels on it
+    mask, gone = _tracker()._rest_mask(video, frame, place)
+    assert not gone and (mask == (square & (x < 0.01))).all()
+    # its heights capped at 1.8 cm (rho 2 cm): 0.3 x 2 / 1.8 = 0.33 is asked, 0.43 is there
+    tracker = _tracker()
+    tracker.heights = tracker.heights.capped(0.018)
+    assert tracker._rest_mask(video, frame, place)[0] is not None
+    # capped at 1 cm: 0.6 asked, bounded by small_place_presence_fraction (0.5); the place is empty
+    tracker.heights = tracker.heights.capped(0.01)
+    mask, gone = tracker._rest_mask(video, frame, place)
+    assert mask is None and gone
+    tracker = _tracker(small_place_presence_fraction=0.35)
+    tracker.heights = tracker.heights.capped(0.01)
+    assert tracker._rest_mask(video, frame, place)[0] is not None  # 0.35 asked, 0.43 there
