@@ -1035,9 +1035,9 @@ class GeometricTracker:
         return cand | mask if (mask & cand).sum() >= p.candidate_agreement * n else cand
 
     def _mask(self, video: VideoSource, frame: Frame, model: ObjectModel, pose: np.ndarray, presence_fraction: float | None = None) -> tuple[np.ndarray | None, bool]:
-        """The mask of ``model`` at ``pose`` in ``frame`` (None when it is empty) and whether the depth sees
-        through where it should be (the object is not there): its surface pixels fewer than
-        ``presence_fraction`` (default ``params.presence_fraction``) of surface and seen-through pixels."""
+        """The mask of ``model`` at ``pose`` in ``frame`` (None when it is empty: its surface pixels fewer than
+        ``presence_fraction``, default ``params.presence_fraction``, of surface and seen-through pixels) and
+        whether the depth sees through where it should be (the object is not there)."""
         p = self.params
         presence = p.presence_fraction if presence_fraction is None else presence_fraction
         view = self._view(video, frame, model, pose)
