@@ -11,6 +11,11 @@ every surviving object's masks with the ground truth and prints the figures of i
   mask is empty count as 0;
 * wrong-object frames: frames where an object's mask covers more pixels of another true object than of its own;
 * surviving duplicates: survivors matched to a true object that already has one; handled objects missed;
+* in-hand poses: over the object's true interaction frames, the share with a tracked pose, and where there is
+  one its translation (of the object's centroid, cm) and rotation (deg) error, medians, and the share of the
+  interaction frames within 1 cm and 5°; the track's object frame is aligned with the true mesh frame at its
+  best frame, where the tracker defines it (the seed's centroid, the world's axes), so the errors are the
+  drift of the tracked motion from there;
 * frames/s per object: the tracker's own timing, frames / wall seconds of its task (objects run in parallel on
   the cores, and the machine may be shared) and frames / CPU seconds of its thread (one core's worth).
 
@@ -47,11 +52,16 @@ import zarr
 
 from flows.evaluate import find_scans
 from pickscan_tasks.config import PickScanConfig, load_config
+from pickscan_tasks.metrics import fit_object_alignment, object_pose_errors
+from storage.geometry import invert_rigid
 from storage.ground_truth import GroundTruth
 from storage.store import ScanStore
 
 #: A true object is visible in a frame when it covers at least this many pixels.
 MIN_VISIBLE_PX = 100
+#: An in-hand pose is right when within both bounds of the truth (metres, degrees): issue 6's per-object bounds
+#: on the reconstruction's median pose error.
+POSE_OK_M, POSE_OK_DEG = 0.01, 5.0
 
 
 def run_scan(scan_dir: Path, out: Path, extra: list[str]) -> dict:
@@ -113,9 +123,31 @@ def evaluate_object(mask: zarr.Array, gt: GroundTruth, k: int, chunk: int = 128)
     }
 
 
-def retrack(run_dir: Path, object_id: int, config: PickScanConfig) -> tuple[np.ndarray, dict]:
+def evaluate_poses(poses: np.ndarray, gt: GroundTruth, k: int, best_frame: int) -> dict:
+    """The in-hand poses of a track (``poses`` (T,4,4) object-to-world, NaN where unknown) against true object
+    ``k``'s over its interaction frames: the share with a pose, the median translation (cm) and rotation (deg)
+    errors, and the share within :data:`POSE_OK_M` and :data:`POSE_OK_DEG`. The object frame is aligned with
+    the mesh frame at ``best_frame`` (where the tracker defines it); without a pose there, by the alignment
+    fitted over the interaction frames."""
+    frames = np.concatenate([np.arange(a, b + 1) for kk, a, b in gt.interactions.tolist() if kk == k] or [np.zeros(0, int)])
+    if not frames.size:
+        return {"pose_known": float("nan"), "pose_cm": float("nan"), "pose_deg": float("nan"), "pose_ok": float("nan")}
+    est, truth = poses[frames], gt.object_poses[k][frames]
+    at_best = np.isfinite(poses[best_frame]).all() and np.isfinite(gt.object_poses[k][best_frame]).all()
+    alignment = invert_rigid(gt.object_poses[k][best_frame]) @ poses[best_frame] if at_best else fit_object_alignment(est, truth)
+    dt, dr = object_pose_errors(est, truth, alignment)
+    known = np.isfinite(dt)
+    return {
+        "pose_known": float(known.mean()),
+        "pose_cm": float(np.median(dt[known]) * 100) if known.any() else float("nan"),
+        "pose_deg": float(np.median(dr[known])) if known.any() else float("nan"),
+        "pose_ok": float((known & (np.nan_to_num(dt, nan=np.inf) <= POSE_OK_M) & (np.nan_to_num(dr, nan=np.inf) <= POSE_OK_DEG)).mean()),
+    }
+
+
+def retrack(run_dir: Path, object_id: int, config: PickScanConfig) -> tuple[np.ndarray, np.ndarray, dict]:
     """Track object ``object_id`` of a run again with this checkout's tracker, alone, reading the run's store
-    only: its (T,h,w) bool masks and the tracker's statistics."""
+    only: its (T,h,w) bool masks, (T,4,4) poses and the tracker's statistics."""
     from pickscan_tasks.oracle import STEP as ORACLE_STEP
     from pickscan_tasks.tracking import read_seeds, track_seed_record
 
@@ -126,8 +158,8 @@ def retrack(run_dir: Path, object_id: int, config: PickScanConfig) -> tuple[np.n
     def write(a: int, m: np.ndarray) -> None:
         masks[a : a + len(m)] = m
 
-    _, stats = track_seed_record(store, seed, config.tracking, config.moving.rho_m, write)
-    return masks, stats
+    poses, stats = track_seed_record(store, seed, config.tracking, config.moving.rho_m, write)
+    return masks, poses, stats
 
 
 def evaluate(scan_dir: Path, run_dir: Path, retrack_with: PickScanConfig | None = None) -> dict:
@@ -139,10 +171,12 @@ def evaluate(scan_dir: Path, run_dir: Path, retrack_with: PickScanConfig | None 
     interactions = {r["id"]: (r["start"], r["end"]) for r in records}
     stats = {s["id"]: s for s in store["objects"].attrs["tracking"]}
     masks = {r["id"]: store["objects"][str(r["id"])]["mask"] for r in records}
+    poses = {r["id"]: store["objects"][str(r["id"])]["poses"] for r in records}
     if retrack_with is not None:
         retracked = {r["id"]: retrack(run_dir, r["id"], retrack_with) for r in records if not r["suppressed"]}
-        masks.update({i: m for i, (m, _) in retracked.items()})
-        stats = {i: s for i, (_, s) in retracked.items()}  # the survivors' speeds only: nothing else ran
+        masks.update({i: m for i, (m, _, _) in retracked.items()})
+        poses.update({i: p for i, (_, p, _) in retracked.items()})
+        stats = {i: s for i, (_, _, s) in retracked.items()}  # the survivors' speeds only: nothing else ran
     survivors, taken, duplicates = [], set(), 0
     for r in records:
         if r["suppressed"]:
@@ -155,7 +189,7 @@ def evaluate(scan_dir: Path, run_dir: Path, retrack_with: PickScanConfig | None 
             continue
         duplicates += k in taken
         taken.add(k)
-        survivors.append({"id": r["id"], "object": gt.object_names[k], "fps": fps, "cpu_fps": cpu_fps, **evaluate_object(masks[r["id"]], gt, k)})
+        survivors.append({"id": r["id"], "object": gt.object_names[k], "fps": fps, "cpu_fps": cpu_fps, **evaluate_object(masks[r["id"]], gt, k), **evaluate_poses(np.asarray(poses[r["id"]][...]), gt, k, r["best_frame"])})
     handled = {int(k) for k in gt.interactions[:, 0].tolist()}
     timings = json.loads((run_dir / "timings.json").read_text())
     return {
@@ -191,7 +225,7 @@ def main() -> None:
     scans = find_scans(args.dataset, tuple(args.only) if args.only else None)
     extra = [x for o in args.overrides for x in ("--set", o)]
     print(f"cores: {len(os.sched_getaffinity(0))}; {len(scans)} scans; {time.strftime('%Y-%m-%d')}; overrides: {args.overrides or 'none'}")
-    print(f"{'scan':<14} {'obj':>3} {'true object':<16} {'IoU inter':>9} {'IoU vis':>7} {'frames i/v':>11} {'wrong':>5} {'f/s':>6} {'f/cpu-s':>7}")
+    print(f"{'scan':<14} {'obj':>3} {'true object':<16} {'IoU inter':>9} {'IoU vis':>7} {'frames i/v':>11} {'wrong':>5} {'f/s':>6} {'f/cpu-s':>7} {'pose known':>10} {'cm':>5} {'deg':>6} {'1cm,5deg':>8}")
     rows = []
     for scan in scans:
         if args.runs is not None:
@@ -211,7 +245,7 @@ def main() -> None:
                 print(f"{scan.name:<14} {s['id']:>3} {'(no true object)':<16}")
                 continue
             f = s["fps"]
-            print(f"{scan.name:<14} {s['id']:>3} {s['object']:<16} {s['iou_interaction']:>9.3f} {s['iou_visible']:>7.3f} {s['interaction_frames']:>5}/{s['visible_frames']:<5} {s['wrong_frames']:>5} {'' if f is None else f'{f:.0f}':>6} {s['cpu_fps']:>7.0f}")
+            print(f"{scan.name:<14} {s['id']:>3} {s['object']:<16} {s['iou_interaction']:>9.3f} {s['iou_visible']:>7.3f} {s['interaction_frames']:>5}/{s['visible_frames']:<5} {s['wrong_frames']:>5} {'' if f is None else f'{f:.0f}':>6} {s['cpu_fps']:>7.0f} {s['pose_known']:>10.2f} {s['pose_cm']:>5.1f} {s['pose_deg']:>6.1f} {s['pose_ok']:>8.2f}")
         print(f"{scan.name:<14} objects {r['objects']}, survivors {len(r['survivors'])}, surviving duplicates {r['duplicates']}, unmatched {r['unmatched']}, handled objects missed {r['missed']}; frames/s per object median {statistics.median(r['fps_per_object']) if r['fps_per_object'] else float('nan'):.0f}" + (" (retracked alone: the suppressed tracks' take-over is missing)" if retrack_with is not None and r["suppressed"] else ""))
     if not rows:
         return
@@ -219,6 +253,7 @@ def main() -> None:
     print()
     if matched:
         print(f"mean IoU over interaction frames {np.nanmean([s['iou_interaction'] for s in matched]):.3f} (target >= 0.85), over visible frames {np.nanmean([s['iou_visible'] for s in matched]):.3f} (target >= 0.80)")
+        print(f"in-hand poses over the interaction frames: known {np.nanmean([s['pose_known'] for s in matched]):.2f}, median error {np.nanmedian([s['pose_cm'] for s in matched]):.1f} cm / {np.nanmedian([s['pose_deg'] for s in matched]):.1f} deg (medians over objects), within 1 cm and 5 deg {np.nanmean([s['pose_ok'] for s in matched]):.2f} of the frames (mean over objects)")
     print(f"wrong-object frames {sum(s['wrong_frames'] for s in matched)} (target 0); surviving duplicates {sum(r['duplicates'] for _, r in rows)} (target 0)")
     fps = [f for _, r in rows for f in r["fps_per_object"]]
     cpu = [f for _, r in rows for f in r["cpu_fps_per_object"]]

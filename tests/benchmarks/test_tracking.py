@@ -1,0 +1,55 @@
+"""The tracking benchmark's in-hand pose figures (``benchmarks/tracking.py``), on hand-made poses."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+
+def benchmark_module():
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "tracking.py"
+    spec = importlib.util.spec_from_file_location("tracking_benchmark", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def rigid(deg_about_z: float, t: tuple[float, float, float]) -> np.ndarray:
+    c, s = np.cos(np.radians(deg_about_z)), np.sin(np.radians(deg_about_z))
+    m = np.eye(4)
+    m[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    m[:3, 3] = t
+    return m
+
+
+def test_in_hand_poses_are_measured_from_the_best_frame_over_the_interaction_frames():
+    bench = benchmark_module()
+    T = 10
+    # the true mesh frame turns 10 deg and moves 1 cm a frame; the object is handled in frames 2..7
+    truth = np.stack([rigid(10.0 * t, (0.01 * t, 0.0, 0.5)) for t in range(T)])
+    gt = SimpleNamespace(interactions=np.array([[0, 2, 7], [1, 0, 9]]), object_poses=truth[None])
+    # the track's object frame: world axes at its best frame 4, origin 3 cm off the mesh origin
+    alignment = np.linalg.inv(truth[4]) @ rigid(0.0, (0.03, 0.0, 0.5))
+    poses = truth @ alignment
+    poses[3] = np.nan  # lost
+    poses[6, :3, 3] += [0.0, 0.02, 0.0]  # 2 cm off
+    poses[7, :3, :3] = poses[7, :3, :3] @ rigid(8.0, (0, 0, 0))[:3, :3]  # 8 deg off
+    poses[0] = rigid(90.0, (1.0, 1.0, 1.0))  # outside the interaction: not counted
+    got = bench.evaluate_poses(poses, gt, 0, best_frame=4)
+    assert got["pose_known"] == pytest.approx(5 / 6)
+    assert got["pose_cm"] == pytest.approx(0.0, abs=1e-9)  # 0, 0, 0, 2 cm, 0 (the rotated frame keeps its centroid)
+    assert got["pose_deg"] == pytest.approx(0.0, abs=1e-6)  # 0, 0, 0, 0, 8 deg
+    assert got["pose_ok"] == pytest.approx(3 / 6)  # frames 2, 4, 5
+    assert bench.evaluate_poses(poses, gt, 0, best_frame=6)["pose_cm"] == pytest.approx(2.0)  # aligned on the wrong frame
+
+
+def test_a_track_without_any_pose_has_none_known_and_no_error():
+    bench = benchmark_module()
+    gt = SimpleNamespace(interactions=np.array([[0, 1, 3]]), object_poses=np.tile(np.eye(4), (1, 5, 1, 1)))
+    got = bench.evaluate_poses(np.full((5, 4, 4), np.nan), gt, 0, best_frame=2)
+    assert got["pose_known"] == 0.0 and got["pose_ok"] == 0.0
+    assert np.isnan(got["pose_cm"]) and np.isnan(got["pose_deg"])
