@@ -2,20 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-
-def benchmark_module():
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "tracking.py"
-    spec = importlib.util.spec_from_file_location("tracking_benchmark", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from tests.benchmark_scripts import load_benchmark
 
 
 def rigid(deg_about_z: float, t: tuple[float, float, float]) -> np.ndarray:
@@ -27,7 +19,7 @@ def rigid(deg_about_z: float, t: tuple[float, float, float]) -> np.ndarray:
 
 
 def test_in_hand_poses_are_measured_from_the_best_frame_over_the_interaction_frames():
-    bench = benchmark_module()
+    bench = load_benchmark("tracking")
     T = 10
     # the true mesh frame turns 10 deg and moves 1 cm a frame; the object is handled in frames 2..7
     truth = np.stack([rigid(10.0 * t, (0.01 * t, 0.0, 0.5)) for t in range(T)])
@@ -48,7 +40,7 @@ def test_in_hand_poses_are_measured_from_the_best_frame_over_the_interaction_fra
 
 
 def test_a_track_without_any_pose_has_none_known_and_no_error():
-    bench = benchmark_module()
+    bench = load_benchmark("tracking")
     gt = SimpleNamespace(interactions=np.array([[0, 1, 3]]), object_poses=np.tile(np.eye(4), (1, 5, 1, 1)))
     got = bench.evaluate_poses(np.full((5, 4, 4), np.nan), gt, 0, best_frame=2)
     assert got["pose_known"] == 0.0 and got["pose_ok"] == 0.0

@@ -24,6 +24,7 @@ from pickscan_tasks.tracking import camera_points
 from storage.errors import ScanInputError
 from storage.ground_truth import GroundTruth
 from storage.store import ScanStore
+from tests.benchmark_scripts import load_benchmark
 from tests.flows.test_cli import run_cli
 
 
@@ -138,13 +139,7 @@ def test_the_independent_recomputation_script_agrees(evaluated):
 
 
 def recomputation_script():
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[2] / "benchmarks" / "recompute_results.py"
-    spec = importlib.util.spec_from_file_location("recompute_results", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("recompute_results")
 
 
 def test_the_recomputation_judges_a_chamfer_by_its_first_draw_then_by_the_spread_of_its_draws():
