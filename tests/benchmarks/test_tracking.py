@@ -8,29 +8,22 @@ import numpy as np
 import pytest
 
 from tests.benchmark_scripts import load_benchmark
-
-
-def rigid(deg_about_z: float, t: tuple[float, float, float]) -> np.ndarray:
-    c, s = np.cos(np.radians(deg_about_z)), np.sin(np.radians(deg_about_z))
-    m = np.eye(4)
-    m[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
-    m[:3, 3] = t
-    return m
+from tests.poses import turn_z
 
 
 def test_in_hand_poses_are_measured_from_the_best_frame_over_the_interaction_frames():
     bench = load_benchmark("tracking")
     T = 10
     # the true mesh frame turns 10 deg and moves 1 cm a frame; the object is handled in frames 2..7
-    truth = np.stack([rigid(10.0 * t, (0.01 * t, 0.0, 0.5)) for t in range(T)])
+    truth = np.stack([turn_z(10.0 * t, (0.01 * t, 0.0, 0.5)) for t in range(T)])
     gt = SimpleNamespace(interactions=np.array([[0, 2, 7], [1, 0, 9]]), object_poses=truth[None])
     # the track's object frame: world axes at its best frame 4, origin 3 cm off the mesh origin
-    alignment = np.linalg.inv(truth[4]) @ rigid(0.0, (0.03, 0.0, 0.5))
+    alignment = np.linalg.inv(truth[4]) @ turn_z(0.0, (0.03, 0.0, 0.5))
     poses = truth @ alignment
     poses[3] = np.nan  # lost
     poses[6, :3, 3] += [0.0, 0.02, 0.0]  # 2 cm off
-    poses[7, :3, :3] = poses[7, :3, :3] @ rigid(8.0, (0, 0, 0))[:3, :3]  # 8 deg off
-    poses[0] = rigid(90.0, (1.0, 1.0, 1.0))  # outside the interaction: not counted
+    poses[7, :3, :3] = poses[7, :3, :3] @ turn_z(8.0, (0, 0, 0))[:3, :3]  # 8 deg off
+    poses[0] = turn_z(90.0, (1.0, 1.0, 1.0))  # outside the interaction: not counted
     got = bench.evaluate_poses(poses, gt, 0, best_frame=4)
     assert got["pose_known"] == pytest.approx(5 / 6)
     assert got["pose_cm"] == pytest.approx(0.0, abs=1e-9)  # 0, 0, 0, 2 cm, 0 (the rotated frame keeps its centroid)

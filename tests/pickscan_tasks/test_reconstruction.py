@@ -24,6 +24,7 @@ from pickscan_tasks.reconstruction import (
     Track,
 )
 from storage.geometry import invert_rigid, unit_rays
+from tests.poses import turn_z
 
 H, W = 120, 160
 K = np.array([[150.0, 0, 79.5], [0, 150.0, 59.5], [0, 0, 1]])
@@ -294,10 +295,3 @@ def test_a_stretch_at_rest_without_a_registration_keeps_its_poses():
     T_oc[1] = np.nan  # a lost frame is no member
     held = hold_resting_poses(frames, T_oc, np.zeros(3, bool), T_wc, T_wo)
     np.testing.assert_array_equal(held, T_oc)
-
-
-def turn_z(deg: float) -> np.ndarray:
-    """(4,4) turn about z by ``deg`` degrees."""
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("z", deg, degrees=True).as_matrix()
-    return T

@@ -15,6 +15,7 @@ from storage.geometry import (
     rigidity_errors,
     scale_intrinsics,
 )
+from tests.poses import turn_z
 
 
 def test_scale_intrinsics_maps_image_centre_to_image_centre():
@@ -97,26 +98,18 @@ def test_backproject_then_project_is_identity():
     np.testing.assert_allclose(uv, [[20.0, 10.0]], atol=1e-4)
 
 
-def _turn_z(deg: float, t=(0.0, 0.0, 0.0)) -> np.ndarray:
-    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
-    T = np.eye(4)
-    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
-    T[:3, 3] = t
-    return T
-
-
 def test_nearest_rotation_of_a_scaled_rotation_is_the_rotation():
-    R = _turn_z(30.0)[:3, :3]
+    R = turn_z(30.0)[:3, :3]
     np.testing.assert_allclose(nearest_rotation(2.5 * R), R, atol=1e-12)
 
 
 def test_mean_rigid_of_opposite_turns_is_no_turn_and_averages_the_translations():
-    mean = mean_rigid(np.stack([_turn_z(10.0, (0.01, 0.0, 0.0)), _turn_z(-10.0, (0.03, 0.02, 0.0))]))
+    mean = mean_rigid(np.stack([turn_z(10.0, (0.01, 0.0, 0.0)), turn_z(-10.0, (0.03, 0.02, 0.0))]))
     np.testing.assert_allclose(mean[:3, :3], np.eye(3), atol=1e-12)
     np.testing.assert_allclose(mean[:3, 3], [0.02, 0.01, 0.0], atol=1e-12)
     np.testing.assert_allclose(mean[3], [0, 0, 0, 1])
 
 
 def test_mean_rigid_of_one_pose_is_that_pose():
-    T = _turn_z(37.0, (0.1, -0.2, 0.3))
+    T = turn_z(37.0, (0.1, -0.2, 0.3))
     np.testing.assert_allclose(mean_rigid(T[None]), T, atol=1e-12)
