@@ -52,7 +52,7 @@ import zarr
 
 from flows.evaluate import find_scans
 from pickscan_tasks.config import PickScanConfig, load_config
-from pickscan_tasks.metrics import fit_object_alignment, object_pose_errors
+from pickscan_tasks.metrics import object_pose_errors
 from storage.geometry import invert_rigid
 from storage.ground_truth import GroundTruth
 from storage.store import ScanStore
@@ -127,15 +127,13 @@ def evaluate_poses(poses: np.ndarray, gt: GroundTruth, k: int, best_frame: int) 
     """The in-hand poses of a track (``poses`` (T,4,4) object-to-world, NaN where unknown) against true object
     ``k``'s over its interaction frames: the share with a pose, the median translation (cm) and rotation (deg)
     errors, and the share within :data:`POSE_OK_M` and :data:`POSE_OK_DEG`. The object frame is aligned with
-    the mesh frame at ``best_frame`` (where the tracker defines it); without a pose there, by the alignment
-    fitted over the interaction frames."""
+    the mesh frame at ``best_frame``, where the tracker defines it (a track without a pose there has none)."""
     frames = np.concatenate([np.arange(a, b + 1) for kk, a, b in gt.interactions.tolist() if kk == k] or [np.zeros(0, int)])
     if not frames.size:
         return {"pose_known": float("nan"), "pose_cm": float("nan"), "pose_deg": float("nan"), "pose_ok": float("nan")}
     est, truth = poses[frames], gt.object_poses[k][frames]
-    at_best = np.isfinite(poses[best_frame]).all() and np.isfinite(gt.object_poses[k][best_frame]).all()
-    alignment = invert_rigid(gt.object_poses[k][best_frame]) @ poses[best_frame] if at_best else fit_object_alignment(est, truth)
-    dt, dr = object_pose_errors(est, truth, alignment)
+    # NaN where the best frame has no pose: then every error is NaN
+    dt, dr = object_pose_errors(est, truth, invert_rigid(gt.object_poses[k][best_frame]) @ poses[best_frame])
     known = np.isfinite(dt)
     return {
         "pose_known": float(known.mean()),
