@@ -19,6 +19,9 @@ Pose refinement's ICP finds its correspondences among the initial cloud's points
 as its gate, and sums each Gauss-Newton step's normal equations in the same pass: clutter s0's 234 keyframes
 in 2.3-2.6 instead of 3.8-4.1 s (4.0-4.4 against 6.9-7.4 CPU-seconds), the refined poses equal to 4e-16 m.
 
+The tracker's frame-to-frame ICP sums each step's normal equations (point-to-plane and point-to-point) over the
+pairs its KD-tree found in one loop: 0.04 instead of 0.9 ms a step for 600 pairs, equal to 5e-16 relative.
+
 The kernels release the GIL (``nogil``), so the steps' chunk threads run them in parallel, and are cached on
 disk after their first compilation (about 2 s).
 """
@@ -710,3 +713,89 @@ def point_to_plane_system_into(source: np.ndarray, pose: np.ndarray, points: np.
         for v in range(u):
             A[u, v] = A[v, u]
     return matches
+
+
+@numba.njit(cache=True, nogil=True)
+def paired_icp_system_into(x: np.ndarray, index: np.ndarray, target: np.ndarray, normals: np.ndarray, huber: float, point_weight: float, A: np.ndarray, b: np.ndarray) -> int:
+    """One Gauss-Newton step's normal equations of the tracker's ICP (point-to-plane, Huber-weighted, plus
+    ``point_weight`` times point-to-point), from pairs already found, in one pass over them.
+
+    A pair (``x[m]``, ``target[index[m]]``, normal ``n``) with ``r = (x - y) . n`` adds ``w J^T J`` and ``-w J r``
+    with ``J = [x x n, n]`` and the Huber weight ``w`` (1 for ``|r| <= huber``, else ``huber / |r|``); its
+    point-to-point residual ``e = x - y`` adds ``point_weight`` times ``G^T G`` and ``-G^T e`` with
+    ``G = [-[x]_x, I]`` (the derivative of ``x + omega x x + t``, a left perturbation (omega, t)).
+
+    Args:
+        x: (N,3) float64 model points at the current pose, camera frame.
+        index: (N,) int64 row of each one's target, ``len(target)`` where it has none.
+        target: (M,3) float32 or float64 points.
+        normals: (M,3) float64 unit normals (zeros: point term only).
+        huber: metres.
+        point_weight: weight of the point-to-point residual.
+        A: (6,6) float64 out.
+        b: (6,) float64 out.
+
+    Returns:
+        The number of pairs.
+    """
+    A[:] = 0.0
+    b[:] = 0.0
+    J = np.empty(6)
+    pairs = 0
+    sxx = np.zeros((3, 3))  # sum of x x^T
+    s = np.zeros(3)  # sum of x
+    cross = np.zeros(3)  # sum of x x e
+    esum = np.zeros(3)  # sum of e
+    M = target.shape[0]
+    for m in range(x.shape[0]):
+        j = index[m]
+        if j >= M:
+            continue
+        pairs += 1
+        px, py, pz = x[m, 0], x[m, 1], x[m, 2]
+        ex, ey, ez = px - np.float64(target[j, 0]), py - np.float64(target[j, 1]), pz - np.float64(target[j, 2])
+        nx, ny, nz = normals[j, 0], normals[j, 1], normals[j, 2]
+        r = ex * nx + ey * ny + ez * nz
+        w = 1.0 if abs(r) <= huber else huber / abs(r)
+        J[0] = py * nz - pz * ny
+        J[1] = pz * nx - px * nz
+        J[2] = px * ny - py * nx
+        J[3], J[4], J[5] = nx, ny, nz
+        for u in range(6):
+            b[u] -= w * J[u] * r
+            for v in range(u, 6):
+                A[u, v] += w * J[u] * J[v]
+        sxx[0, 0] += px * px
+        sxx[0, 1] += px * py
+        sxx[0, 2] += px * pz
+        sxx[1, 1] += py * py
+        sxx[1, 2] += py * pz
+        sxx[2, 2] += pz * pz
+        s[0] += px
+        s[1] += py
+        s[2] += pz
+        cross[0] += py * ez - pz * ey
+        cross[1] += pz * ex - px * ez
+        cross[2] += px * ey - py * ex
+        esum[0] += ex
+        esum[1] += ey
+        esum[2] += ez
+    sxx[1, 0], sxx[2, 0], sxx[2, 1] = sxx[0, 1], sxx[0, 2], sxx[1, 2]
+    trace = sxx[0, 0] + sxx[1, 1] + sxx[2, 2]
+    # sum of G^T G = [[sum |x|^2 I - x x^T, [s]_x], [[s]_x^T, n I]]; upper triangle only, mirrored below
+    for u in range(3):
+        for v in range(u, 3):
+            A[u, v] += point_weight * ((trace if u == v else 0.0) - sxx[u, v])
+        A[u + 3, u + 3] += point_weight * pairs
+        b[u] -= point_weight * cross[u]
+        b[u + 3] -= point_weight * esum[u]
+    A[0, 4] -= point_weight * s[2]
+    A[0, 5] += point_weight * s[1]
+    A[1, 3] += point_weight * s[2]
+    A[1, 5] -= point_weight * s[0]
+    A[2, 3] -= point_weight * s[1]
+    A[2, 4] += point_weight * s[0]
+    for u in range(6):
+        for v in range(u):
+            A[u, v] = A[v, u]
+    return pairs

@@ -61,6 +61,7 @@ from pickscan_tasks.candidates import fingertip_mask, on_plane
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, run_in_worker_process
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.initial_cloud import DistanceGrid, load_grid
+from pickscan_tasks.kernels import paired_icp_system_into
 from pickscan_tasks.masks import arm_margin, close_square, dilate_square, fill_dropouts
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
 from pickscan_tasks.oracle import STEP as ORACLE_STEP
@@ -303,31 +304,15 @@ def icp_to_segment(
     if len(model) < 3 or len(target) < 3:
         return IcpResult(pose=T, inliers=0, visible=len(model))
     tree = cKDTree(target, balanced_tree=False, compact_nodes=False)
-    normals = np.nan_to_num(target_normals.astype(np.float64))
+    normals = np.ascontiguousarray(np.nan_to_num(target_normals.astype(np.float64)))
+    A, b = np.empty((6, 6)), np.empty(6)
     inliers = 0
     for _ in range(iterations):
         x = model @ T[:3, :3].T + T[:3, 3]
-        d, idx = tree.query(x, distance_upper_bound=gate_m)
-        ok = np.isfinite(d)
-        inliers = int(ok.sum())
+        _, idx = tree.query(x, distance_upper_bound=gate_m)
+        inliers = paired_icp_system_into(x, idx, target, normals, HUBER_M, point_weight, A, b)
         if inliers < 10:
             break
-        x, y, n = x[ok], target[idx[ok]].astype(np.float64), normals[idx[ok]]
-        r = ((x - y) * n).sum(axis=1)
-        wgt = np.where(np.abs(r) <= HUBER_M, 1.0, HUBER_M / np.maximum(np.abs(r), 1e-12))
-        J = np.concatenate([np.cross(x, n), n], axis=1)
-        A = (J * wgt[:, None]).T @ J
-        b = -(J * wgt[:, None]).T @ r
-        # point-to-point rows: d(x + w x x + t)/d(w, t) = [-[x]_x, I]; summed in closed form over the pairs
-        e = x - y
-        xx = x.T @ x
-        A_ww = np.trace(xx) * np.eye(3) - xx  # sum of [x]_x^T [x]_x
-        s = x.sum(axis=0)
-        skew_sum = np.array([[0, -s[2], s[1]], [s[2], 0, -s[0]], [-s[1], s[0], 0]])
-        A_pp = np.block([[A_ww, skew_sum], [skew_sum.T, len(x) * np.eye(3)]])
-        b_pp = -np.concatenate([np.cross(x, e).sum(axis=0), e.sum(axis=0)])
-        A = A + point_weight * A_pp
-        b = b + point_weight * b_pp
         try:
             step = np.linalg.solve(A + 1e-6 * np.eye(6), b)
         except np.linalg.LinAlgError:

@@ -194,3 +194,38 @@ def test_label_counts_and_kept_labels_match_their_numpy_definitions():
     counts = np.zeros(7, np.int64)
     masked_label_counts_into(labels, mask, counts)
     np.testing.assert_array_equal(counts, np.bincount(labels[mask], minlength=7))
+
+
+def test_paired_icp_system_pins_one_pair_and_matches_stacked_rows():
+    from pickscan_tasks.kernels import paired_icp_system_into
+
+    A, b = np.empty((6, 6)), np.empty(6)
+    # x = (1,2,3) paired with y = x + (0,0,0.002) on normal z: r = -0.002 (inside the Huber band, w = 1),
+    # J = [x x n, n] = (2,-1,0, 0,0,1); e = (0,0,-0.002), x x e = (-0.004, 0.002, 0);
+    # b = -J r - 0.5 [x x e, e] = 0.002 J + 0.5 (0.004, -0.002, 0, 0, 0, 0.002); the second row has no target
+    x = np.array([[1.0, 2.0, 3.0], [5.0, 5.0, 5.0]])
+    target = np.array([[1.0, 2.0, 3.002]])
+    pairs = paired_icp_system_into(x, np.array([0, 1]), target, np.array([[0.0, 0.0, 1.0]]), 0.005, 0.5, A, b)
+    assert pairs == 1
+    np.testing.assert_allclose(b, [0.006, -0.003, 0, 0, 0, 0.003], atol=1e-7)
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(0, 0.1, (50, 3)) + [0, 0, 0.6]
+    target = x[::-1] + rng.normal(0, 0.004, (50, 3))
+    normals = rng.normal(size=(50, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    index = rng.integers(0, 60, 50)  # 50..59: no target
+    pairs = paired_icp_system_into(x, index, target, normals, 0.005, 0.3, A, b)
+    ok = index < 50
+    p, y, n = x[ok], target[index[ok]], normals[index[ok]]
+    r = ((p - y) * n).sum(axis=1)
+    w = np.minimum(1.0, 0.005 / np.abs(r))
+    J = np.hstack([np.cross(p, n), n])
+    skew = np.zeros((len(p), 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
+    skew -= skew.transpose(0, 2, 1)
+    G = np.concatenate([-skew, np.broadcast_to(np.eye(3), skew.shape)], axis=2).reshape(-1, 6)  # 3 rows a pair
+    e = (p - y).reshape(-1)
+    assert pairs == ok.sum()
+    np.testing.assert_allclose(A, (J * w[:, None]).T @ J + 0.3 * G.T @ G, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(b, -(J * w[:, None]).T @ r - 0.3 * G.T @ e, rtol=1e-12, atol=1e-12)
