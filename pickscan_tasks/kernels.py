@@ -20,7 +20,9 @@ as its gate, and sums each Gauss-Newton step's normal equations in the same pass
 in 2.3-2.6 instead of 3.8-4.1 s (4.0-4.4 against 6.9-7.4 CPU-seconds), the refined poses equal to 4e-16 m.
 
 The tracker's frame-to-frame ICP sums each step's normal equations (point-to-plane and point-to-point) over the
-pairs its KD-tree found in one loop: 0.04 instead of 0.9 ms a step for 600 pairs, equal to 5e-16 relative.
+pairs its KD-tree found in one loop: 0.04 instead of 0.9 ms a step for 600 pairs, equal to 5e-16 relative. Its
+z-buffers (the model's silhouette, its visible points) keep the nearest depth per pixel in one loop instead of
+``numpy.minimum.at``: the same buffers to the bit.
 
 The kernels release the GIL (``nogil``), so the steps' chunk threads run them in parallel, and are cached on
 disk after their first compilation (about 2 s).
@@ -799,3 +801,33 @@ def paired_icp_system_into(x: np.ndarray, index: np.ndarray, target: np.ndarray,
         for v in range(u):
             A[u, v] = A[v, u]
     return pairs
+
+
+@numba.njit(cache=True, nogil=True)
+def zbuffer_into(points_cam: np.ndarray, K: np.ndarray, w: int, zbuf: np.ndarray, pixel: np.ndarray) -> None:
+    """Z-buffer of camera-frame points: each point's nearest pixel (``storage.geometry.nearest_pixels``: rounded
+    half to even, in front of the camera beyond 1 cm, inside the image) keeps the smallest depth that falls in it.
+
+    Args:
+        points_cam: (N,3) float64 camera-frame points (OpenCV axes), metres; NaN rows fall nowhere.
+        K: (3,3) float64 intrinsics.
+        w: image width; the height is ``len(zbuf) // w``.
+        zbuf: (h*w,) float32 or float64, in and out: lowered to the nearest depth per pixel (fill it with inf).
+        pixel: (N,) int64 out: each point's pixel ``v * w + u``, -1 where it falls outside.
+    """
+    h = zbuf.shape[0] // w
+    for m in range(points_cam.shape[0]):
+        z = points_cam[m, 2]
+        pixel[m] = -1
+        if not z > 0.01:
+            continue
+        u = np.rint(K[0, 0] * points_cam[m, 0] / z + K[0, 2])
+        v = np.rint(K[1, 1] * points_cam[m, 1] / z + K[1, 2])
+        if not (u >= 0 and u < w and v >= 0 and v < h):
+            continue
+        p = int(v) * w + int(u)
+        pixel[m] = p
+        old = zbuf[p]
+        zbuf[p] = z  # cast to the buffer's type, then compared in it
+        if zbuf[p] > old:
+            zbuf[p] = old

@@ -61,7 +61,7 @@ from pickscan_tasks.candidates import fingertip_mask, on_plane
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, run_in_worker_process
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.initial_cloud import DistanceGrid, load_grid
-from pickscan_tasks.kernels import paired_icp_system_into
+from pickscan_tasks.kernels import paired_icp_system_into, zbuffer_into
 from pickscan_tasks.masks import arm_margin, close_square, dilate_square, fill_dropouts
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
 from pickscan_tasks.oracle import STEP as ORACLE_STEP
@@ -229,12 +229,13 @@ def render_depth(points_cam: np.ndarray, K: np.ndarray, h: int, w: int, spacing_
         ``(depth, raw)``: (h,w) float32 splatted depth and the unsplatted one (one pixel per point), inf where
         nothing renders.
     """
-    u, v, ok = nearest_pixels(points_cam, K, h, w)
     raw = np.full(h * w, np.inf, np.float32)
+    pixel = np.empty(len(points_cam), np.int64)
+    zbuffer_into(np.ascontiguousarray(points_cam, np.float64), np.asarray(K, np.float64), w, raw, pixel)
+    ok = pixel >= 0
     if not ok.any():
         return raw.reshape(h, w), raw.reshape(h, w)
     z = points_cam[ok, 2].astype(np.float32)
-    np.minimum.at(raw, v[ok] * w + u[ok], z)
     raw = raw.reshape(h, w)
     radius = int(np.ceil(0.5 * K[0, 0] * spacing_m / max(float(np.median(z)), 0.05)))
     size = 2 * max(radius, 1) + 1
@@ -263,12 +264,13 @@ class IcpResult:
 def visible_points(model: np.ndarray, model_normals: np.ndarray, obj_to_cam: np.ndarray, K: np.ndarray, h: int, w: int, tolerance_m: float) -> np.ndarray:
     """Indices of the model points seen at ``obj_to_cam``: inside the image, facing the camera and not behind
     the model's own nearer surface (z within ``tolerance_m`` of the z-buffer at their pixel)."""
-    cam = model @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3]
-    u, v, ok = nearest_pixels(cam, K, h, w)
+    cam = np.ascontiguousarray(model @ obj_to_cam[:3, :3].T + obj_to_cam[:3, 3], np.float64)
     facing = ((model_normals @ obj_to_cam[:3, :3].T) * cam).sum(axis=1) < 0
     zbuf = np.full(h * w, np.inf)
-    np.minimum.at(zbuf, (v * w + u)[ok], cam[ok, 2])
-    front = cam[:, 2] <= zbuf[v * w + u] + tolerance_m
+    pixel = np.empty(len(cam), np.int64)
+    zbuffer_into(cam, np.asarray(K, np.float64), w, zbuf, pixel)
+    ok = pixel >= 0
+    front = cam[:, 2] <= zbuf[np.where(ok, pixel, 0)] + tolerance_m
     return np.flatnonzero(ok & facing & front)
 
 

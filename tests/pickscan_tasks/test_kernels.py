@@ -229,3 +229,25 @@ def test_paired_icp_system_pins_one_pair_and_matches_stacked_rows():
     assert pairs == ok.sum()
     np.testing.assert_allclose(A, (J * w[:, None]).T @ J + 0.3 * G.T @ G, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(b, -(J * w[:, None]).T @ r - 0.3 * G.T @ e, rtol=1e-12, atol=1e-12)
+
+
+def test_zbuffer_keeps_the_nearest_point_per_pixel_and_marks_the_points_outside():
+    from pickscan_tasks.kernels import zbuffer_into
+
+    K = np.array([[100.0, 0.0, 1.0], [0.0, 100.0, 1.0], [0.0, 0.0, 1.0]])  # a 3x2 (w x h) image
+    points = np.array(
+        [
+            [0.0, 0.0, 2.0],  # u = 1, v = 1 -> pixel 4
+            [0.0, 0.0, 1.0],  # same pixel, nearer: it wins
+            [-0.005, -0.01, 1.0],  # u = rint(0.5) = 0 (half to even), v = 0 -> pixel 0
+            [0.015, 0.0, 1.0],  # u = rint(2.5) = 2, v = 1 -> pixel 5
+            [0.02, 0.0, 1.0],  # u = 3: outside
+            [0.0, 0.0, 0.005],  # nearer than 1 cm
+            [np.nan, 0.0, 1.0],
+        ]
+    )
+    zbuf = np.full(6, np.inf, np.float32)
+    pixel = np.empty(len(points), np.int64)
+    zbuffer_into(points, K, 3, zbuf, pixel)
+    np.testing.assert_array_equal(pixel, [4, 4, 0, 5, -1, -1, -1])
+    np.testing.assert_array_equal(zbuf, [1.0, np.inf, np.inf, np.inf, 1.0, 1.0])
