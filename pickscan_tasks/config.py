@@ -356,8 +356,19 @@ class TrackingParams(Section):
     """ICP pairs farther apart than this are outliers (a held object moves about 1.5 cm per frame at 0.4 m/s, 30 fps)."""
 
     icp_point_weight: float = Field(0.3, ge=0)
-    """Weight of ICP's point-to-point residual beside the point-to-plane one (which alone slides along flat and
-    cylindrical faces)."""
+    """With ``icp_method=point_to_plane``: the weight of its point-to-point residual beside the point-to-plane one
+    (which alone slides along flat and cylindrical faces)."""
+
+    icp_method: Literal["point_to_plane", "colored"] = "point_to_plane"
+    """``point_to_plane``: the tracker's own depth-only ICP (point-to-plane and point-to-point). ``colored``:
+    Open3D's coloured ICP (point-to-plane plus the intensity's gradient), whose texture holds a turn about a
+    symmetry axis that the depth does not see (paper-1 s0's mustard bottle: median rotation error 110 -> 10.5
+    deg, its reconstruction's chamfer 1.16 -> 0.70 cm) but which has no point-to-point term: a flat face of one
+    colour slides off in its own plane (the tracker tests' slab is lost). Not the default until it has one."""
+
+    icp_lambda_geometric: float = Field(0.968, ge=0, le=1)
+    """With ``icp_method=colored``: the weight of the geometric residual against the photometric one (Open3D's
+    default)."""
 
     min_facing_cos: float = Field(0.2, ge=0, lt=1)
     """ICP targets must face the camera at more than this cosine (flying pixels at depth edges do not)."""

@@ -7,9 +7,10 @@ The object is rigid, the camera poses are known and the object only moves while 
   metres: ``poses[best_frame]`` is a pure translation) and the first model (points in that frame, on a voxel
   grid);
 * **interaction**: from the best frame forwards to the interaction's end and backwards to its start, the
-  object's pose is tracked frame to frame by projective point-to-plane ICP of the model's visible points
-  against the depth (arm pixels excluded), predicted with constant velocity; each frame's candidate mask near
-  the predicted silhouette adds points to the model, so it covers the sides the hand turns into view;
+  object's pose is tracked frame to frame by ICP of the model's visible points against the depth near the
+  predicted silhouette (arm pixels excluded), coloured (the texture holds the turns the depth cannot see) or
+  depth-only, predicted with constant velocity; each frame's candidate mask near the predicted silhouette adds
+  points (and their colours) to the model, so it covers the sides the hand turns into view;
 * **rest**: outside the tracked span the first (last) tracked pose is held where the resting place before
   (after) it matches the model placed there, and unknown otherwise; a later handling of the same object is its
   own detection, merged by non-maximum suppression;
@@ -325,6 +326,55 @@ def icp_to_segment(
     return IcpResult(pose=T, inliers=inliers, visible=len(model))
 
 
+def coloured_icp_to_segment(
+    model: np.ndarray,
+    init: np.ndarray,
+    target: np.ndarray,
+    target_normals: np.ndarray,
+    colours: tuple[np.ndarray, np.ndarray],
+    iterations: int,
+    gate_m: float,
+    lambda_geometric: float,
+) -> IcpResult:
+    """:func:`icp_to_segment`'s alignment by Open3D's coloured ICP (Park, Zhou and Koltun 2017): the point-to-plane
+    residual plus a photometric one, the model points' intensities (the mean of R, G and B: hue alone counts for
+    nothing) against the target's intensity gradient on its tangent planes, weighted ``lambda_geometric`` and
+    ``1 - lambda_geometric``. A turn about a symmetry axis
+    (a bottle's about its own) moves no surface but moves the texture.
+
+    Args:
+        model, init, target, target_normals, iterations, gate_m: as :func:`icp_to_segment` (target rows without a
+            normal are left out).
+        colours: (N,3) model and (M,3) target RGB in [0, 1].
+        lambda_geometric: weight of the geometric residual, in [0, 1].
+
+    Returns:
+        :class:`IcpResult`; the inliers are the pairs within ``gate_m`` at the end (0 when there were none).
+    """
+    import open3d as o3d  # only this ICP method needs it
+
+    ok = np.isfinite(target_normals).all(axis=1)
+    if len(model) < 3 or ok.sum() < 3:
+        return IcpResult(pose=init.copy(), inliers=0, visible=len(model))
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(model, np.float64)))
+    source.colors = o3d.utility.Vector3dVector(np.clip(np.asarray(colours[0], np.float64), 0.0, 1.0))
+    segment = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(target[ok], np.float64)))
+    segment.normals = o3d.utility.Vector3dVector(np.asarray(target_normals[ok], np.float64))
+    segment.colors = o3d.utility.Vector3dVector(np.asarray(colours[1][ok], np.float64))
+    registration = o3d.pipelines.registration
+    try:
+        result = registration.registration_colored_icp(
+            source, segment, gate_m, np.asarray(init, np.float64),
+            registration.TransformationEstimationForColoredICP(lambda_geometric=lambda_geometric),
+            registration.ICPConvergenceCriteria(max_iteration=iterations),
+        )
+    except RuntimeError as exc:  # Open3D raises when no model point has a target within the gate
+        if "No correspondences" not in str(exc):
+            raise
+        return IcpResult(pose=init.copy(), inliers=0, visible=len(model))
+    return IcpResult(pose=np.asarray(result.transformation), inliers=len(result.correspondence_set), visible=len(model))
+
+
 def clusters(points: np.ndarray, link_m: float) -> np.ndarray:
     """(N,) int labels of the groups of (N,3) points joined by chains of neighbours closer than ``link_m`` (metres)."""
     n = len(points)
@@ -484,19 +534,24 @@ class ObjectModel:
         self._keys = np.zeros((0, 3), np.int64)
         self._counts = np.zeros(0, np.int64)
         self._normal_sums = np.zeros((0, 3), np.float64)
+        self._colour_sums = np.zeros((0, 3), np.float64)
         self.points = np.zeros((0, 3), np.float64)
         self.normals = np.zeros((0, 3), np.float64)
+        self.colours = np.zeros((0, 3), np.float64)
         self.tree: cKDTree | None = None
 
-    def add(self, points: np.ndarray, normals: np.ndarray, weight: int = 1) -> None:
+    def add(self, points: np.ndarray, normals: np.ndarray, weight: int = 1, colours: np.ndarray | None = None) -> None:
         """Add (N,3) object-frame points with (N,3) unit normals (rows with NaN ignored), each counting
-        ``weight`` observations."""
+        ``weight`` observations, with their (N,3) RGB colours in [0, 1] (None: black, for models whose colours
+        are not used: the resting places)."""
         ok = np.isfinite(points).all(axis=1) & np.isfinite(normals).all(axis=1)
         if not ok.any():
             return
         keys = np.concatenate([self._keys, np.floor(points[ok] / self.voxel).astype(np.int64)])
         counts = np.concatenate([self._counts, np.full(int(ok.sum()), weight, np.int64)])
         sums = np.concatenate([self._normal_sums, normals[ok] * weight])
+        new_colours = np.zeros((int(ok.sum()), 3)) if colours is None else np.asarray(colours, np.float64)[ok] * weight
+        colour_sums = np.concatenate([self._colour_sums, new_colours])
         codes = lexicographic_codes(keys)
         if codes is None:
             self._keys, inverse = np.unique(keys, axis=0, return_inverse=True)
@@ -506,6 +561,7 @@ class ObjectModel:
         inverse = inverse.reshape(-1)
         self._counts = np.bincount(inverse, weights=counts, minlength=len(self._keys)).astype(np.int64)
         self._normal_sums = np.stack([np.bincount(inverse, weights=sums[:, k], minlength=len(self._keys)) for k in range(3)], axis=1)
+        self._colour_sums = np.stack([np.bincount(inverse, weights=colour_sums[:, k], minlength=len(self._keys)) for k in range(3)], axis=1)
 
     def rebuild(self) -> None:
         """Refresh ``points``, ``normals`` and ``tree`` from the voxels seen often enough."""
@@ -513,6 +569,7 @@ class ObjectModel:
         self.points = (self._keys[keep] + 0.5) * self.voxel
         n = self._normal_sums[keep]
         self.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        self.colours = self._colour_sums[keep] / self._counts[keep, None]
         self.tree = cKDTree(self.points) if len(self.points) else None
 
     def __len__(self) -> int:
@@ -591,6 +648,7 @@ class _View:
     arm: np.ndarray  # (hc,wc) bool, dilated
     candidate: np.ndarray  # (hc,wc) bool
     moved: np.ndarray  # (hc,wc) bool: the point is off the initial scene (distance >= rho)
+    rgb: np.ndarray | None = None  # (hc,wc,3) float RGB in [0, 1] for the coloured ICP (``icp_method``), else None
 
 
 def middle_extent(points: np.ndarray) -> float:
@@ -664,6 +722,7 @@ class GeometricTracker:
             arm=arm_margin(frame.arm[box], p.arm_dilation_px),
             candidate=frame.candidate[box],
             moved=np.asarray(frame.distance[box], np.float32) >= self.heights.off_scene_m,
+            rgb=frame.rgb[box] / 255.0 if p.icp_method == "colored" else None,
         )
 
     def _fit(self, video: VideoSource, frame: Frame, model: ObjectModel, pose: np.ndarray) -> np.ndarray | None:
@@ -689,7 +748,12 @@ class GeometricTracker:
             sel &= view.candidate
         idx = np.flatnonzero(sel)
         target = view.points.reshape(-1, 3)[idx]
-        res = icp_to_segment(model.points[seen], obj_to_cam, target, normals.reshape(-1, 3)[idx], p.icp_iterations, p.icp_gate_m, p.icp_point_weight)
+        target_normals = normals.reshape(-1, 3)[idx]
+        if view.rgb is None:
+            res = icp_to_segment(model.points[seen], obj_to_cam, target, target_normals, p.icp_iterations, p.icp_gate_m, p.icp_point_weight)
+        else:
+            colours = (model.colours[seen], view.rgb.reshape(-1, 3)[idx])
+            res = coloured_icp_to_segment(model.points[seen], obj_to_cam, target, target_normals, colours, p.icp_iterations, p.icp_gate_m, p.icp_lambda_geometric)
         self.stats["icp_frames"] = self.stats.get("icp_frames", 0) + 1
         if res.inliers < max(p.min_inliers, p.min_inlier_fraction * res.visible):
             return None
@@ -734,7 +798,7 @@ class GeometricTracker:
         d = np.full(len(obj), np.inf)
         d[ok], _ = model.tree.query(obj[ok], distance_upper_bound=p.grow_adjacency_m)
         close = np.isfinite(d)
-        model.add(obj[close], obj_n[close])
+        model.add(obj[close], obj_n[close], colours=None if view.rgb is None else view.rgb.reshape(-1, 3)[idx][close])
 
     # ---------------------------------------------------------------- passes
     def _seed(self, video: VideoSource, seed: TrackSeed) -> tuple[ObjectModel, np.ndarray | None]:
@@ -753,7 +817,7 @@ class GeometricTracker:
         obj = world - origin
         # flying pixels at the mask's edge stay out of the model (they still count for the centroid: the convention)
         core = cv2.erode(seed.mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)[sel]
-        model.add(obj[core], normals[sel][core].astype(np.float64) @ R.T, weight=p.model_min_views)
+        model.add(obj[core], normals[sel][core].astype(np.float64) @ R.T, weight=p.model_min_views, colours=frame.rgb[sel][core] / 255.0)
         model.rebuild()
         return model, origin
 

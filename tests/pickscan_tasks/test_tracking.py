@@ -15,6 +15,7 @@ from pickscan_tasks.tracking import (
     ObjectModel,
     TrackSeed,
     _responsible,
+    coloured_icp_to_segment,
     grow_by_colour,
     held_by_colour,
     icp_to_segment,
@@ -26,6 +27,8 @@ from pickscan_tasks.tracking import (
     orthonormalised,
     render_depth,
 )
+
+from tests.poses import turn_z
 
 K = np.array([[60.0, 0.0, 31.5], [0.0, 60.0, 23.5], [0.0, 0.0, 1.0]])
 H, W = 48, 64
@@ -78,6 +81,51 @@ def test_icp_to_segment_recovers_a_small_motion_of_a_box():
     assert np.abs(res.pose[:3, 3] - truth[:3, 3]).max() < 1e-3  # within the measurement's point spacing
     assert np.abs(res.pose[:3, :3] - truth[:3, :3]).max() < 1e-2
     assert res.inliers == len(pts)
+
+
+def _striped_cylinder(step_deg: float, turn_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points, radial normals and RGB of a cylinder (radius 3 cm, height 10 cm, axis z) whose colour turns with
+    the angle (six stripes of brightness: Open3D's coloured ICP compares intensities), the texture turned by ``turn_deg`` about the axis: the surface does not move."""
+    a, z = np.meshgrid(np.radians(np.arange(0.0, 360.0, step_deg)), np.arange(-0.05, 0.05, 0.003))
+    a, z = a.ravel(), z.ravel()
+    points = np.stack([0.03 * np.cos(a), 0.03 * np.sin(a), z], axis=1)
+    normals = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1)
+    shade = 0.5 + 0.4 * np.sin(6 * (a - np.radians(turn_deg)))
+    return points, normals, np.stack([shade, 0.8 * shade, 0.2 + 0.0 * a], axis=1)
+
+
+def test_coloured_icp_holds_a_turn_about_a_symmetry_axis_that_depth_alone_does_not():
+    model, _, model_rgb = _striped_cylinder(3.0, 0.0)
+    # the same cylinder measured densely, 0.6 m in front of the camera, turned 6 degrees about its axis: its
+    # surface is where it was, only the stripes moved
+    dense, dense_n, dense_rgb = _striped_cylinder(1.0, 6.0)
+    at = turn_z(0.0, (0.0, 0.0, 0.6))
+    target = dense + at[:3, 3]
+    truth = at @ turn_z(6.0)
+    depth_only = icp_to_segment(model, at, target, dense_n, iterations=30, gate_m=0.03, point_weight=0.3)
+    coloured = coloured_icp_to_segment(model, at, target, dense_n, (model_rgb, dense_rgb), iterations=30, gate_m=0.03, lambda_geometric=0.968)
+
+    def turn_error_deg(pose: np.ndarray) -> float:
+        d = pose[:3, :3].T @ truth[:3, :3]
+        return float(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1))))
+
+    assert turn_error_deg(depth_only.pose) > 5.0  # nothing in the depth says it turned
+    assert turn_error_deg(coloured.pose) < 1.0
+    assert np.abs(coloured.pose[:3, 3] - truth[:3, 3]).max() < 1e-3
+    assert coloured.inliers == len(model)
+    # no target within the gate: a failed fit, not an exception
+    far = coloured_icp_to_segment(model, at, target + 1.0, dense_n, (model_rgb, dense_rgb), iterations=5, gate_m=0.03, lambda_geometric=0.968)
+    assert far.inliers == 0 and np.array_equal(far.pose, at)
+
+
+def test_object_model_colours_are_each_voxels_mean_weighted_by_observations():
+    model = ObjectModel(voxel_m=0.01, min_views=1)
+    up = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    model.add(np.array([[0.001, 0.001, 0.001], [0.5, 0.5, 0.5]]), up, weight=3, colours=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]))
+    model.add(np.array([[0.002, 0.002, 0.002]]), up[:1], colours=np.array([[0.0, 1.0, 0.0]]))
+    model.rebuild()
+    order = np.argsort(model.points[:, 0])
+    np.testing.assert_allclose(model.colours[order], [[0.75, 0.25, 0.0], [0.0, 0.0, 1.0]])  # (3 red + 1 green) / 4
 
 
 def test_object_model_keeps_voxels_seen_often_enough():
