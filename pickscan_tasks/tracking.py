@@ -525,12 +525,13 @@ class ObjectModel:
     Each voxel keeps the number of observations that fell in it and the sum of their normals (each oriented
     towards the camera that saw it, so the mean normal points out of the surface even for a mug's inside). A
     voxel is part of the model once ``min_views`` observations fell in it (the seed counts for that many), so
-    isolated noise and flying pixels stay out.
+    isolated noise and flying pixels stay out. A ``coloured`` model also keeps the sum of their colours.
     """
 
-    def __init__(self, voxel_m: float, min_views: int) -> None:
+    def __init__(self, voxel_m: float, min_views: int, coloured: bool = False) -> None:
         self.voxel = float(voxel_m)
         self.min_views = int(min_views)
+        self.coloured = coloured
         self._keys = np.zeros((0, 3), np.int64)
         self._counts = np.zeros(0, np.int64)
         self._normal_sums = np.zeros((0, 3), np.float64)
@@ -542,16 +543,14 @@ class ObjectModel:
 
     def add(self, points: np.ndarray, normals: np.ndarray, weight: int = 1, colours: np.ndarray | None = None) -> None:
         """Add (N,3) object-frame points with (N,3) unit normals (rows with NaN ignored), each counting
-        ``weight`` observations, with their (N,3) RGB colours in [0, 1] (None: black, for models whose colours
-        are not used: the resting places)."""
+        ``weight`` observations, and, if the model is ``coloured``, their (N,3) RGB colours in [0, 1] (required
+        then, ignored otherwise)."""
         ok = np.isfinite(points).all(axis=1) & np.isfinite(normals).all(axis=1)
         if not ok.any():
             return
         keys = np.concatenate([self._keys, np.floor(points[ok] / self.voxel).astype(np.int64)])
         counts = np.concatenate([self._counts, np.full(int(ok.sum()), weight, np.int64)])
         sums = np.concatenate([self._normal_sums, normals[ok] * weight])
-        new_colours = np.zeros((int(ok.sum()), 3)) if colours is None else np.asarray(colours, np.float64)[ok] * weight
-        colour_sums = np.concatenate([self._colour_sums, new_colours])
         codes = lexicographic_codes(keys)
         if codes is None:
             self._keys, inverse = np.unique(keys, axis=0, return_inverse=True)
@@ -561,7 +560,9 @@ class ObjectModel:
         inverse = inverse.reshape(-1)
         self._counts = np.bincount(inverse, weights=counts, minlength=len(self._keys)).astype(np.int64)
         self._normal_sums = np.stack([np.bincount(inverse, weights=sums[:, k], minlength=len(self._keys)) for k in range(3)], axis=1)
-        self._colour_sums = np.stack([np.bincount(inverse, weights=colour_sums[:, k], minlength=len(self._keys)) for k in range(3)], axis=1)
+        if self.coloured:
+            colour_sums = np.concatenate([self._colour_sums, np.asarray(colours, np.float64)[ok] * weight])
+            self._colour_sums = np.stack([np.bincount(inverse, weights=colour_sums[:, k], minlength=len(self._keys)) for k in range(3)], axis=1)
 
     def rebuild(self) -> None:
         """Refresh ``points``, ``normals`` and ``tree`` from the voxels seen often enough."""
@@ -569,7 +570,8 @@ class ObjectModel:
         self.points = (self._keys[keep] + 0.5) * self.voxel
         n = self._normal_sums[keep]
         self.normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        self.colours = self._colour_sums[keep] / self._counts[keep, None]
+        if self.coloured:
+            self.colours = self._colour_sums[keep] / self._counts[keep, None]
         self.tree = cKDTree(self.points) if len(self.points) else None
 
     def __len__(self) -> int:
@@ -808,7 +810,7 @@ class GeometricTracker:
         pts = camera_points(frame.depth, video.K)
         normals = image_normals(pts)
         sel = seed.mask & np.isfinite(pts[..., 2])
-        model = ObjectModel(p.model_voxel_m, p.model_min_views)
+        model = ObjectModel(p.model_voxel_m, p.model_min_views, coloured=p.icp_method == "colored")
         if sel.sum() < 3:
             return model, None
         R, t = frame.camera[:3, :3], frame.camera[:3, 3]

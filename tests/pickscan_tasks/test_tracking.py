@@ -119,7 +119,7 @@ def test_coloured_icp_holds_a_turn_about_a_symmetry_axis_that_depth_alone_does_n
 
 
 def test_object_model_colours_are_each_voxels_mean_weighted_by_observations():
-    model = ObjectModel(voxel_m=0.01, min_views=1)
+    model = ObjectModel(voxel_m=0.01, min_views=1, coloured=True)
     up = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
     model.add(np.array([[0.001, 0.001, 0.001], [0.5, 0.5, 0.5]]), up, weight=3, colours=np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]))
     model.add(np.array([[0.002, 0.002, 0.002]]), up[:1], colours=np.array([[0.0, 1.0, 0.0]]))
