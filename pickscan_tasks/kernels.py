@@ -663,6 +663,21 @@ def nearest_within_into(queries: np.ndarray, points: np.ndarray, cell_start: np.
 
 
 @numba.njit(cache=True, nogil=True)
+def _add_point_to_plane_pair(qx: float, qy: float, qz: float, nx: float, ny: float, nz: float, r: float, huber: float, J: np.ndarray, A: np.ndarray, b: np.ndarray) -> None:
+    """Add one pair's Huber-weighted point-to-plane row to the upper triangle of ``A`` and to ``b``: point q, the
+    target's normal n, residual ``r = (q - p) . n``, ``J = [q x n, n]`` (``J`` is scratch, (6,))."""
+    w = 1.0 if abs(r) <= huber else huber / abs(r)
+    J[0] = qy * nz - qz * ny
+    J[1] = qz * nx - qx * nz
+    J[2] = qx * ny - qy * nx
+    J[3], J[4], J[5] = nx, ny, nz
+    for u in range(6):
+        b[u] -= w * J[u] * r
+        for v in range(u, 6):
+            A[u, v] += w * J[u] * J[v]
+
+
+@numba.njit(cache=True, nogil=True)
 def point_to_plane_system_into(source: np.ndarray, pose: np.ndarray, points: np.ndarray, normals: np.ndarray, cell_start: np.ndarray, dims: np.ndarray, origin: np.ndarray, cell: float, radius: float, huber: float, A: np.ndarray, b: np.ndarray) -> int:
     """One Gauss-Newton step's normal equations of robust point-to-plane ICP, in one pass over the points.
 
@@ -702,15 +717,7 @@ def point_to_plane_system_into(source: np.ndarray, pose: np.ndarray, points: np.
         matches += 1
         nx, ny, nz = np.float64(normals[found, 0]), np.float64(normals[found, 1]), np.float64(normals[found, 2])
         r = (qx - np.float64(points[found, 0])) * nx + (qy - np.float64(points[found, 1])) * ny + (qz - np.float64(points[found, 2])) * nz
-        w = 1.0 if abs(r) <= huber else huber / abs(r)
-        J[0] = qy * nz - qz * ny
-        J[1] = qz * nx - qx * nz
-        J[2] = qx * ny - qy * nx
-        J[3], J[4], J[5] = nx, ny, nz
-        for u in range(6):
-            b[u] -= w * J[u] * r
-            for v in range(u, 6):
-                A[u, v] += w * J[u] * J[v]
+        _add_point_to_plane_pair(qx, qy, qz, nx, ny, nz, r, huber, J, A, b)
     for u in range(6):
         for v in range(u):
             A[u, v] = A[v, u]
@@ -758,15 +765,7 @@ def paired_icp_system_into(x: np.ndarray, index: np.ndarray, target: np.ndarray,
         ex, ey, ez = px - np.float64(target[j, 0]), py - np.float64(target[j, 1]), pz - np.float64(target[j, 2])
         nx, ny, nz = normals[j, 0], normals[j, 1], normals[j, 2]
         r = ex * nx + ey * ny + ez * nz
-        w = 1.0 if abs(r) <= huber else huber / abs(r)
-        J[0] = py * nz - pz * ny
-        J[1] = pz * nx - px * nz
-        J[2] = px * ny - py * nx
-        J[3], J[4], J[5] = nx, ny, nz
-        for u in range(6):
-            b[u] -= w * J[u] * r
-            for v in range(u, 6):
-                A[u, v] += w * J[u] * J[v]
+        _add_point_to_plane_pair(px, py, pz, nx, ny, nz, r, huber, J, A, b)
         sxx[0, 0] += px * px
         sxx[0, 1] += px * py
         sxx[0, 2] += px * pz
