@@ -75,6 +75,7 @@ __all__ = [
     "ObjectModel",
     "TrackSeed",
     "VideoSource",
+    "coloured_icp_to_segment",
     "image_normals",
     "icp_to_segment",
     "render_depth",
@@ -339,8 +340,8 @@ def coloured_icp_to_segment(
     """:func:`icp_to_segment`'s alignment by Open3D's coloured ICP (Park, Zhou and Koltun 2017): the point-to-plane
     residual plus a photometric one, the model points' intensities (the mean of R, G and B: hue alone counts for
     nothing) against the target's intensity gradient on its tangent planes, weighted ``lambda_geometric`` and
-    ``1 - lambda_geometric``. A turn about a symmetry axis
-    (a bottle's about its own) moves no surface but moves the texture.
+    ``1 - lambda_geometric``. A turn about a symmetry axis (a bottle's about its own) moves no surface but moves
+    the texture. It has no point-to-point term: a flat face of one colour slides in its own plane.
 
     Args:
         model, init, target, target_normals, iterations, gate_m: as :func:`icp_to_segment` (target rows without a
@@ -565,7 +566,7 @@ class ObjectModel:
             self._colour_sums = np.stack([np.bincount(inverse, weights=colour_sums[:, k], minlength=len(self._keys)) for k in range(3)], axis=1)
 
     def rebuild(self) -> None:
-        """Refresh ``points``, ``normals`` and ``tree`` from the voxels seen often enough."""
+        """Refresh ``points``, ``normals``, ``colours`` (a coloured model's) and ``tree`` from the voxels seen often enough."""
         keep = self._counts >= self.min_views
         self.points = (self._keys[keep] + 0.5) * self.voxel
         n = self._normal_sums[keep]
