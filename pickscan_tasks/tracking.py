@@ -358,7 +358,7 @@ def coloured_icp_to_segment(
     if len(model) < 3 or ok.sum() < 3:
         return IcpResult(pose=init.copy(), inliers=0, visible=len(model))
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(model, np.float64)))
-    source.colors = o3d.utility.Vector3dVector(np.clip(np.asarray(colours[0], np.float64), 0.0, 1.0))
+    source.colors = o3d.utility.Vector3dVector(np.asarray(colours[0], np.float64))
     segment = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(target[ok], np.float64)))
     segment.normals = o3d.utility.Vector3dVector(np.asarray(target_normals[ok], np.float64))
     segment.colors = o3d.utility.Vector3dVector(np.asarray(colours[1][ok], np.float64))
@@ -820,7 +820,7 @@ class GeometricTracker:
         obj = world - origin
         # flying pixels at the mask's edge stay out of the model (they still count for the centroid: the convention)
         core = cv2.erode(seed.mask.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)[sel]
-        model.add(obj[core], normals[sel][core].astype(np.float64) @ R.T, weight=p.model_min_views, colours=frame.rgb[sel][core] / 255.0)
+        model.add(obj[core], normals[sel][core].astype(np.float64) @ R.T, weight=p.model_min_views, colours=frame.rgb[sel][core] / 255.0 if model.coloured else None)
         model.rebuild()
         return model, origin
 
