@@ -830,3 +830,73 @@ def zbuffer_into(points_cam: np.ndarray, K: np.ndarray, w: int, zbuf: np.ndarray
         zbuf[p] = z  # cast to the buffer's type, then compared in it
         if zbuf[p] > old:
             zbuf[p] = old
+
+
+@numba.njit(cache=True, nogil=True)
+def _bilinear(image: np.ndarray, u0: int, v0: int, fu: float, fv: float) -> float:
+    return ((1.0 - fv) * ((1.0 - fu) * image[v0, u0] + fu * image[v0, u0 + 1])
+            + fv * ((1.0 - fu) * image[v0 + 1, u0] + fu * image[v0 + 1, u0 + 1]))
+
+
+@numba.njit(cache=True, nogil=True)
+def photometric_system_add(x: np.ndarray, index: np.ndarray, M: int, intensity: np.ndarray, image: np.ndarray, grad_u: np.ndarray, grad_v: np.ndarray, K: np.ndarray, huber: float, weight: float, A: np.ndarray, b: np.ndarray) -> int:
+    """Add the photometric residual of the paired model points to one Gauss-Newton step's normal equations
+    (direct image alignment, as in dense RGB-D odometry).
+
+    A model point ``x`` (camera frame) with intensity ``c`` projects to ``(u, v) = (fx X/Z + cx, fy Y/Z + cy)``
+    (pixel centres at integers, as ``storage.geometry.nearest_pixels``); its residual is ``r = I(u, v) - c``
+    with ``I`` sampled bilinearly. Its derivative by ``x`` is ``g = (gu fx / Z, gv fy / Z, -(gu fx X + gv fy Y) / Z^2)``
+    (``gu``, ``gv`` the image's gradient per pixel there), so ``J = [x x g, g]`` for a left perturbation
+    (omega, t); the pair adds ``weight w J^T J`` to ``A`` and ``-weight w J r`` to ``b`` with the Huber weight
+    ``w`` (1 for ``|r| <= huber``, else ``huber / |r|``). Only points with a geometric pair count (the others
+    may project onto the background), and only those whose four neighbouring pixels are inside the image.
+
+    Args:
+        x: (N,3) float64 model points at the current pose, camera frame (OpenCV axes), metres.
+        index: (N,) int64 row of each one's geometric pair, ``M`` where it has none.
+        M: number of target points.
+        intensity: (N,) float64 model intensities, the image's units.
+        image, grad_u, grad_v: (h,w) float64 intensity image and its gradients along columns and rows, per pixel.
+        K: (3,3) float64 intrinsics of ``image``.
+        huber: intensity units.
+        weight: weight of the photometric residual against the geometric ones (squared units: metres^2 per
+            intensity^2).
+        A: (6,6) float64, in and out (symmetric; both triangles updated).
+        b: (6,) float64, in and out.
+
+    Returns:
+        The number of points that added a row.
+    """
+    h, w = image.shape
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    J = np.empty(6)
+    rows = 0
+    for m in range(x.shape[0]):
+        if index[m] >= M:
+            continue
+        X, Y, Z = x[m, 0], x[m, 1], x[m, 2]
+        if not Z > 0.01:
+            continue
+        u = fx * X / Z + cx
+        v = fy * Y / Z + cy
+        if not (u >= 0.0 and u < w - 1 and v >= 0.0 and v < h - 1):
+            continue
+        u0, v0 = int(u), int(v)
+        fu, fv = u - u0, v - v0
+        r = _bilinear(image, u0, v0, fu, fv) - intensity[m]
+        gu = _bilinear(grad_u, u0, v0, fu, fv)
+        gv = _bilinear(grad_v, u0, v0, fu, fv)
+        gx = gu * fx / Z
+        gy = gv * fy / Z
+        gz = -(gu * fx * X + gv * fy * Y) / (Z * Z)
+        J[0] = Y * gz - Z * gy
+        J[1] = Z * gx - X * gz
+        J[2] = X * gy - Y * gx
+        J[3], J[4], J[5] = gx, gy, gz
+        s = weight * (1.0 if abs(r) <= huber else huber / abs(r))
+        rows += 1
+        for p in range(6):
+            b[p] -= s * J[p] * r
+            for q in range(6):
+                A[p, q] += s * J[p] * J[q]
+    return rows

@@ -251,3 +251,30 @@ def test_zbuffer_keeps_the_nearest_point_per_pixel_and_marks_the_points_outside(
     zbuffer_into(points, K, 3, zbuf, pixel)
     np.testing.assert_array_equal(pixel, [4, 4, 0, 5, -1, -1, -1])
     np.testing.assert_array_equal(zbuf, [1.0, np.inf, np.inf, np.inf, 1.0, 1.0])
+
+
+def test_photometric_system_pins_one_point_and_skips_unpaired_outside_and_far_residuals():
+    from pickscan_tasks.kernels import photometric_system_add
+
+    K = np.array([[100.0, 0.0, 2.0], [0.0, 100.0, 2.0], [0.0, 0.0, 1.0]])
+    u = np.arange(5.0)
+    image = np.tile(0.1 * u, (5, 1))  # I = 0.1 u: gradient 0.1 per pixel along columns, 0 along rows
+    grad_u, grad_v = np.full((5, 5), 0.1), np.zeros((5, 5))
+    A, b = np.zeros((6, 6)), np.zeros(6)
+    # x = (0,0,1) projects to (u, v) = (2, 2): I = 0.2 against c = 0.15, r = 0.05 (inside Huber 1);
+    # g = (0.1 * 100 / 1, 0, -(0.1 * 100 * 0) / 1) = (10, 0, 0); J = [x x g, g] = (0, 10, 0, 10, 0, 0)
+    x = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 1.0], [0.05, 0.0, 1.0]])  # the second has no pair, the third projects to u = 7
+    rows = photometric_system_add(x, np.array([0, 1, 0]), 1, np.array([0.15, 0.15, 0.15]), image, grad_u, grad_v, K, 1.0, 2.0, A, b)
+    assert rows == 1
+    expected = np.zeros((6, 6))
+    expected[np.ix_([1, 3], [1, 3])] = 2.0 * 100.0
+    np.testing.assert_allclose(A, expected, atol=1e-12)
+    np.testing.assert_allclose(b, [0, -1.0, 0, -1.0, 0, 0], atol=1e-12)  # -2 J r
+
+    # x = (0.01, 0, 1) -> u = 3, I = 0.3 against c = 0.0: r = 0.3 beyond Huber 0.1, weight 0.1 / 0.3;
+    # g = (10, 0, -0.1 * 100 * 0.01) = (10, 0, -0.1); J = (0, 10 + 0.01 * 0.1, 0, 10, 0, -0.1)
+    A, b = np.zeros((6, 6)), np.zeros(6)
+    photometric_system_add(np.array([[0.01, 0.0, 1.0]]), np.array([0]), 1, np.array([0.0]), image, grad_u, grad_v, K, 0.1, 1.0, A, b)
+    J = np.array([0.0, 10.001, 0.0, 10.0, 0.0, -0.1])
+    np.testing.assert_allclose(A, np.outer(J, J) / 3.0, rtol=1e-12)
+    np.testing.assert_allclose(b, -J * 0.1, rtol=1e-12)  # -(0.1 / 0.3) J 0.3
