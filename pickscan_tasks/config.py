@@ -364,11 +364,27 @@ class TrackingParams(Section):
     Open3D's coloured ICP (point-to-plane plus the intensity's gradient), whose texture holds a turn about a
     symmetry axis that the depth does not see (paper-1 s0's mustard bottle: median rotation error 110 -> 10.5
     deg, its reconstruction's chamfer 1.16 -> 0.70 cm) but which has no point-to-point term: a flat face of one
-    colour slides off in its own plane (the tracker tests' slab is lost). Not the default until it has one."""
+    colour slides off in its own plane (the tracker tests' slab is lost). Not the default; the tracker's own ICP
+    takes a photometric residual beside its point-to-point one (``icp_photometric_weight``)."""
 
     icp_lambda_geometric: float = Field(0.968, ge=0, le=1)
     """With ``icp_method=colored``: the weight of the geometric residual against the photometric one (Open3D's
     default)."""
+
+    icp_photometric_weight: float = Field(0.0, ge=0)
+    """With ``icp_method=point_to_plane``: the weight of a photometric residual (the model points' mean colours
+    against the frame's intensity where they project) beside the geometric ones, in metres^2 per intensity^2
+    (intensity in [0, 1]); 0 leaves it out. With 0.01: paper-1 s0's mustard bottle's median rotation error 111 ->
+    7.9 deg and its reconstruction's chamfer 1.16 -> 0.40 cm; over the twelve scans' objects the share of in-hand
+    poses within 1 cm and 5 deg 0.024 -> 0.046, the masks unchanged (interaction IoU 0.7982 -> 0.7976). Not the
+    default: paper-1 s1's mug then takes the mustard bottle, lifted 3 s after the mug's track ends, for its
+    place after (680 wrong-object frames), and the tracker tests' slab lifts 16.1 instead of 15 cm."""
+
+    icp_photometric_huber: float = Field(0.05, gt=0)
+    """The photometric residual's Huber threshold (intensity in [0, 1])."""
+
+    icp_intensity_blur_px: float = Field(1.0, ge=0)
+    """The frame's intensity is smoothed by a Gaussian this wide (pixels) before its gradient is taken."""
 
     min_facing_cos: float = Field(0.2, ge=0, lt=1)
     """ICP targets must face the camera at more than this cosine (flying pixels at depth edges do not)."""

@@ -62,7 +62,7 @@ from pickscan_tasks.candidates import fingertip_mask, on_plane
 from pickscan_tasks.common import STEP_CACHE_POLICY, StoreRef, run_in_worker_process
 from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.initial_cloud import DistanceGrid, load_grid
-from pickscan_tasks.kernels import paired_icp_system_into, zbuffer_into
+from pickscan_tasks.kernels import paired_icp_system_into, photometric_system_add, zbuffer_into
 from pickscan_tasks.masks import arm_margin, close_square, dilate_square, fill_dropouts
 from pickscan_tasks.nms import Detection, containment_matrix, suppress_duplicates
 from pickscan_tasks.oracle import STEP as ORACLE_STEP
@@ -276,6 +276,40 @@ def visible_points(model: np.ndarray, model_normals: np.ndarray, obj_to_cam: np.
     return np.flatnonzero(ok & facing & front)
 
 
+@dataclass(frozen=True)
+class IntensityImage:
+    """A frame's intensity for :class:`Photometric`: ``image`` (h,w) float64, the mean of R, G and B in [0, 1]
+    smoothed by a Gaussian, its gradients per pixel along columns (``grad_u``) and rows (``grad_v``), and the
+    (3,3) intrinsics ``K`` of its pixels."""
+
+    image: np.ndarray
+    grad_u: np.ndarray
+    grad_v: np.ndarray
+    K: np.ndarray
+
+    @classmethod
+    def of(cls, rgb: np.ndarray, K: np.ndarray, blur_px: float) -> IntensityImage:
+        """From (h,w,3) uint8 ``rgb`` at intrinsics ``K``, smoothed with a Gaussian of ``blur_px`` pixels (0: none):
+        the model's colours are means over voxels, about one depth pixel wide."""
+        image = rgb.astype(np.float64).mean(axis=2) / 255.0
+        if blur_px > 0:
+            image = cv2.GaussianBlur(image, (0, 0), blur_px)
+        grad_v, grad_u = np.gradient(image)
+        return cls(image=image, grad_u=grad_u, grad_v=grad_v, K=np.asarray(K, np.float64))
+
+
+@dataclass(frozen=True)
+class Photometric:
+    """The photometric residual of :func:`icp_to_segment` (``kernels.photometric_system_add``): the model points'
+    ``intensity`` ((N,) float64, as the image's) against the frame's ``image``, Huber-weighted beyond ``huber``
+    (intensity units), ``weight`` times (metres^2 per intensity^2) beside the geometric residuals."""
+
+    intensity: np.ndarray
+    image: IntensityImage
+    weight: float
+    huber: float
+
+
 def icp_to_segment(
     model: np.ndarray,
     init: np.ndarray,
@@ -284,6 +318,7 @@ def icp_to_segment(
     iterations: int,
     gate_m: float,
     point_weight: float,
+    photometric: Photometric | None = None,
 ) -> IcpResult:
     """Align model points to the measured points of the object's segment by ICP with nearest-neighbour pairs.
 
@@ -300,6 +335,8 @@ def icp_to_segment(
         iterations: Gauss-Newton steps.
         gate_m: correspondence distance, metres.
         point_weight: weight of the point-to-point residual relative to the point-to-plane one.
+        photometric: the model points' intensities against the frame's image (its texture holds a turn about a
+            symmetry axis, which the depth does not see), or None.
 
     Returns:
         :class:`IcpResult` with the refined object-to-camera pose.
@@ -315,6 +352,9 @@ def icp_to_segment(
         x = model @ T[:3, :3].T + T[:3, 3]
         _, idx = tree.query(x, distance_upper_bound=gate_m)
         inliers = paired_icp_system_into(x, idx, target, normals, HUBER_M, point_weight, A, b)
+        if photometric is not None:
+            image = photometric.image
+            photometric_system_add(x, idx, len(target), photometric.intensity, image.image, image.grad_u, image.grad_v, image.K, photometric.huber, photometric.weight, A, b)
         if inliers < 10:
             break
         try:
@@ -651,7 +691,8 @@ class _View:
     arm: np.ndarray  # (hc,wc) bool, dilated
     candidate: np.ndarray  # (hc,wc) bool
     moved: np.ndarray  # (hc,wc) bool: the point is off the initial scene (distance >= rho)
-    rgb: np.ndarray | None = None  # (hc,wc,3) float RGB in [0, 1] for the coloured ICP (``icp_method``), else None
+    rgb: np.ndarray | None = None  # (hc,wc,3) float RGB in [0, 1] when the model is coloured, else None
+    intensity: IntensityImage | None = None  # for the photometric residual (``icp_photometric_weight``), else None
 
 
 def middle_extent(points: np.ndarray) -> float:
@@ -707,6 +748,16 @@ class GeometricTracker:
     def __post_init__(self) -> None:
         self.heights = HeightThresholds(self.rho_m, self.params.vanish_margin_m, self.params.place_table_m)
 
+    @property
+    def _photometric(self) -> bool:
+        """Whether the tracker's own ICP adds the photometric residual (its model then keeps colours)."""
+        return self.params.icp_method == "point_to_plane" and self.params.icp_photometric_weight > 0
+
+    @property
+    def _coloured(self) -> bool:
+        """Whether the model keeps its voxels' colours (for the coloured ICP or the photometric residual)."""
+        return self.params.icp_method == "colored" or self._photometric
+
     # ---------------------------------------------------------------- per-frame pieces
     def _view(self, video: VideoSource, frame: Frame, model: ObjectModel, pose: np.ndarray) -> _View | None:
         p = self.params
@@ -725,7 +776,8 @@ class GeometricTracker:
             arm=arm_margin(frame.arm[box], p.arm_dilation_px),
             candidate=frame.candidate[box],
             moved=np.asarray(frame.distance[box], np.float32) >= self.heights.off_scene_m,
-            rgb=frame.rgb[box] / 255.0 if p.icp_method == "colored" else None,
+            rgb=frame.rgb[box] / 255.0 if self._coloured else None,
+            intensity=IntensityImage.of(frame.rgb[box], K, p.icp_intensity_blur_px) if self._photometric else None,
         )
 
     def _fit(self, video: VideoSource, frame: Frame, model: ObjectModel, pose: np.ndarray) -> np.ndarray | None:
@@ -752,8 +804,12 @@ class GeometricTracker:
         idx = np.flatnonzero(sel)
         target = view.points.reshape(-1, 3)[idx]
         target_normals = normals.reshape(-1, 3)[idx]
-        if view.rgb is None:
-            res = icp_to_segment(model.points[seen], obj_to_cam, target, target_normals, p.icp_iterations, p.icp_gate_m, p.icp_point_weight)
+        if p.icp_method == "point_to_plane":
+            photometric = None
+            if view.intensity is not None:
+                intensity = np.ascontiguousarray(model.colours[seen].mean(axis=1))
+                photometric = Photometric(intensity, view.intensity, p.icp_photometric_weight, p.icp_photometric_huber)
+            res = icp_to_segment(model.points[seen], obj_to_cam, target, target_normals, p.icp_iterations, p.icp_gate_m, p.icp_point_weight, photometric)
         else:
             colours = (model.colours[seen], view.rgb.reshape(-1, 3)[idx])
             res = coloured_icp_to_segment(model.points[seen], obj_to_cam, target, target_normals, colours, p.icp_iterations, p.icp_gate_m, p.icp_lambda_geometric)
@@ -811,7 +867,7 @@ class GeometricTracker:
         pts = camera_points(frame.depth, video.K)
         normals = image_normals(pts)
         sel = seed.mask & np.isfinite(pts[..., 2])
-        model = ObjectModel(p.model_voxel_m, p.model_min_views, coloured=p.icp_method == "colored")
+        model = ObjectModel(p.model_voxel_m, p.model_min_views, coloured=self._coloured)
         if sel.sum() < 3:
             return model, None
         R, t = frame.camera[:3, :3], frame.camera[:3, 3]

@@ -12,7 +12,9 @@ from pickscan_tasks.config import TrackingParams
 from pickscan_tasks.tracking import (
     Frame,
     GeometricTracker,
+    IntensityImage,
     ObjectModel,
+    Photometric,
     TrackSeed,
     _responsible,
     coloured_icp_to_segment,
@@ -116,6 +118,62 @@ def test_coloured_icp_holds_a_turn_about_a_symmetry_axis_that_depth_alone_does_n
     # no target within the gate: a failed fit, not an exception
     far = coloured_icp_to_segment(model, at, target + 1.0, dense_n, (model_rgb, dense_rgb), iterations=5, gate_m=0.03, lambda_geometric=0.968)
     assert far.inliers == 0 and np.array_equal(far.pose, at)
+
+
+def _imaged_striped_cylinder(obj_to_cam: np.ndarray, camera: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """The (h,w,3) uint8 image and (h,w,3) camera-frame points (NaN off the object) of :func:`_striped_cylinder`'s
+    cylinder (stripes unturned) at ``obj_to_cam``, by ray casting its side."""
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    rays = np.stack([(u - camera[0, 2]) / camera[0, 0], (v - camera[1, 2]) / camera[1, 1], np.ones_like(u)], axis=-1)
+    R, t = obj_to_cam[:3, :3], obj_to_cam[:3, 3]
+    o, d = -t @ R, rays @ R  # the camera centre and the rays in the object frame
+    # nearer root of |(o + s d)_xy| = 0.03
+    qa = (d[..., :2] ** 2).sum(axis=-1)
+    qb = 2 * (o[:2] * d[..., :2]).sum(axis=-1)
+    qc = (o[:2] ** 2).sum() - 0.03**2
+    disc = qb**2 - 4 * qa * qc
+    with np.errstate(invalid="ignore"):
+        s = (-qb - np.sqrt(disc)) / (2 * qa)
+    hit = o + s[..., None] * d
+    seen = (disc > 0) & (np.abs(hit[..., 2]) < 0.05)
+    shade = 0.5 + 0.4 * np.sin(6 * np.arctan2(hit[..., 1], hit[..., 0]))
+    rgb = np.stack([shade, 0.8 * shade, np.full_like(shade, 0.2)], axis=-1)
+    rgb[~seen] = 0.3
+    points = np.where(seen[..., None], s[..., None] * rays, np.nan)
+    return np.round(rgb * 255).astype(np.uint8), points
+
+
+def test_photometric_residual_holds_a_turn_about_a_symmetry_axis_and_leaves_a_flat_fit_alone():
+    camera = np.array([[300.0, 0.0, 79.5], [0.0, 300.0, 59.5], [0.0, 0.0, 1.0]])
+    # axis along the image's rows, 0.6 m away; the measured cylinder is turned 6 degrees about its axis
+    at = np.eye(4)
+    at[:3, :3] = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]
+    at[:3, 3] = [0.0, 0.0, 0.6]
+    truth = at @ turn_z(6.0)
+    rgb, points = _imaged_striped_cylinder(truth, camera, 120, 160)
+    seen = np.isfinite(points[..., 2])
+    target = points[seen]
+    target_normals = image_normals(points, seen)[seen]
+    model, model_normals, model_rgb = _striped_cylinder(3.0, 0.0)
+    front = ((model_normals @ at[:3, :3].T) * (model @ at[:3, :3].T + at[:3, 3])).sum(axis=1) < 0
+    model, model_rgb = model[front], model_rgb[front]
+    # unblurred: these model intensities are exact, not means over voxels (blurred by 1 px the fit stops 1.9 deg short)
+    photometric = Photometric(model_rgb.mean(axis=1), IntensityImage.of(rgb, camera, 0.0), weight=0.01, huber=0.05)
+
+    def turn_error_deg(pose: np.ndarray) -> float:
+        d = pose[:3, :3].T @ truth[:3, :3]
+        return float(np.degrees(np.arccos(np.clip((np.trace(d) - 1) / 2, -1, 1))))
+
+    depth_only = icp_to_segment(model, at, target, target_normals, iterations=30, gate_m=0.03, point_weight=0.3)
+    textured = icp_to_segment(model, at, target, target_normals, iterations=30, gate_m=0.03, point_weight=0.3, photometric=photometric)
+    assert turn_error_deg(depth_only.pose) > 5.0  # nothing in the depth says it turned
+    assert turn_error_deg(textured.pose) < 1.0
+    assert np.abs(textured.pose[:3, 3] - truth[:3, 3]).max() < 1e-3
+
+    # an untextured model (one intensity, a flat image) adds no gradient: the depth-only fit, to the bit
+    flat = Photometric(np.full(len(model), 0.5), IntensityImage.of(np.full_like(rgb, 127), camera, 1.0), weight=0.01, huber=0.05)
+    untextured = icp_to_segment(model, at, target, target_normals, iterations=30, gate_m=0.03, point_weight=0.3, photometric=flat)
+    np.testing.assert_array_equal(untextured.pose, depth_only.pose)
 
 
 def test_object_model_colours_are_each_voxels_mean_weighted_by_observations():
