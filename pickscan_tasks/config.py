@@ -491,6 +491,12 @@ class TrackingParams(Section):
     """The object was put back where it stood when this fraction of its place before the interaction is seen on
     again after it (each point in ``stay_fraction`` of its views); the place after is then that place."""
 
+    place_colour_fraction: float = Field(0.3, ge=0, le=1)
+    """Of the pieces of the place after the interaction only those with at least this share of points of the
+    object's colour compete (if any has): the next object lifted soon after the track ends also arrived
+    (paper-1 s1's mug with ``icp_photometric_weight=0.01``: the mustard bottle, share 0.0, against the mug's
+    piece, 0.997). Lego-grid s0's white brick's visible IoU 0.576 -> 0.884; the other objects unchanged."""
+
     arrive_search_m: float = Field(0.4, ge=0)
     """The place after the interaction is searched this much farther out than the model's radius: only points
     that arrive with the put-down qualify, and the hand can carry the object a long way after a track lost in

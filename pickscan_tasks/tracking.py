@@ -964,11 +964,12 @@ class GeometricTracker:
                     break
         return np.concatenate(found).mean(axis=0) if found else None
 
-    def _place(self, video: VideoSource, frames: range, centre: np.ndarray, radius: float, off_scene: bool) -> ObjectModel:
+    def _place(self, video: VideoSource, frames: range, centre: np.ndarray, radius: float, off_scene: bool, coloured: bool = False) -> ObjectModel:
         """World points seen in ``frames`` (not arm, not the table) within ``radius`` of ``centre``, on voxels seen
-        in at least ``place_min_views`` frames; with ``off_scene`` only points off the initial scene."""
+        in at least ``place_min_views`` frames; with ``off_scene`` only points off the initial scene; with
+        ``coloured`` each voxel's mean colour too."""
         p = self.params
-        place = ObjectModel(p.place_voxel_m, p.place_min_views)
+        place = ObjectModel(p.place_voxel_m, p.place_min_views, coloured=coloured)
         for t in frames:
             f = video.frame(t)
             pts = camera_points(f.depth, video.K)
@@ -982,18 +983,20 @@ class GeometricTracker:
                 sel &= ~on_plane(rotated + t_.astype(np.float32), video.table_plane, self.heights.table_m)
             normals = image_normals(pts, sel)
             sel &= _facing(pts, normals, p.min_facing_cos)
-            place.add(pts[sel].astype(np.float64) @ R.T + t_, normals[sel].astype(np.float64) @ R.T)
+            place.add(pts[sel].astype(np.float64) @ R.T + t_, normals[sel].astype(np.float64) @ R.T, colours=f.rgb[sel] / 255.0 if coloured else None)
         place.rebuild()
         return place
 
-    def _nearest_piece(self, places: list[tuple[ObjectModel, np.ndarray, np.ndarray | None]], fraction: float) -> ObjectModel | None:
+    def _nearest_piece(self, places: list[tuple[ObjectModel, np.ndarray, np.ndarray | None]], fraction: float, colours: ColourModel | None = None) -> ObjectModel | None:
         """Of the pieces (:func:`clusters`) of each place (with the centre it was searched around and, or None,
         a strength per point), those with at least ``fraction`` of the largest one's points, and of those the one
         of the highest mean strength, then the one coming nearest to its centre (1: the largest); None when there
         is none with any point. A place is one piece: what else falls in its reach (a neighbour on the table,
         stray points) lies apart from it, and a neighbour can be the larger (paper-1 s0: the cracker box, 448
         points, beside the brick, 391) or nearer (clutter s0: the soup can, 11-13 cm from where the brick's
-        track starts, the brick 16-17 cm: the detected interaction starts after the lift)."""
+        track starts, the brick 16-17 cm: the detected interaction starts after the lift). With the object's
+        ``colours`` (coloured places) only the pieces of which at least ``place_colour_fraction`` of the points
+        are of the object's colour compete, if any are."""
         pieces = []
         for place, centre, strength in places:
             labels = clusters(place.points, self.params.place_link_m)
@@ -1001,6 +1004,8 @@ class GeometricTracker:
                 keep = labels == k
                 score = float(strength[keep].mean()) if strength is not None else 0.0
                 pieces.append((int(keep.sum()), -score, float(np.linalg.norm(place.points[keep] - centre, axis=1).min()), place, keep))
+        if colours is not None:
+            pieces = [pc for pc in pieces if self._colour_share(pc[3], pc[4], colours) >= self.params.place_colour_fraction] or pieces
         if not pieces:
             return None
         biggest = max(n for n, *_ in pieces)
@@ -1092,19 +1097,20 @@ class GeometricTracker:
                 places.append((self._subset(place, keep), c, strength[keep]))
         return self._nearest_piece(places, self.params.place_piece_fraction)
 
-    def _place_after(self, video: VideoSource, centres: list, frames: range, frames_before: range, reach: float) -> ObjectModel | None:
+    def _place_after(self, video: VideoSource, centres: list, frames: range, frames_before: range, reach: float, colours: ColourModel | None) -> ObjectModel | None:
         """Where the object rests after the interaction, put down off the initial scene: points within ``reach``
         of each of ``centres`` seen in ``frames`` (after the interaction) that arrived with it (:meth:`_arrived`,
-        against ``frames_before``); the nearest of the large pieces over the centres (:meth:`_nearest_piece`)."""
+        against ``frames_before``); the largest piece over the centres (:meth:`_nearest_piece`) of those of the
+        object's ``colours`` (None: of any)."""
         within = int(np.ceil(self.params.arrive_s * video.fps / max(frames.step, 1)))
         places = []
         for c in centres:
             if c is not None:
-                place = self._place(video, frames, c, reach, off_scene=True)
+                place = self._place(video, frames, c, reach, off_scene=True, coloured=colours is not None)
                 places.append((self._subset(place, self._arrived(self._states(video, place, frames), self._states(video, place, frames_before), within)), c, None))
         # the largest piece: the track can end in the hand, and a hand holding the object still for a few seconds
         # leaves a piece there that arrived too (paper-1 s0's brick)
-        return self._nearest_piece(places, 1.0)
+        return self._nearest_piece(places, 1.0, colours)
 
     def _returned(self, video: VideoSource, before: ObjectModel | None, frames: range) -> ObjectModel | None:
         """The place before the interaction when the object was put back there: its points on in at least
@@ -1118,11 +1124,18 @@ class GeometricTracker:
         back = on.any(axis=0) & (on.sum(axis=0) >= self.params.stay_fraction * (on | through).sum(axis=0))
         return self._subset(before, back) if back.sum() >= self.params.return_fraction * len(before) else None
 
+    def _colour_share(self, place: ObjectModel, keep: np.ndarray, colours: ColourModel) -> float:
+        """The share of a coloured place's points selected by ``keep`` whose colour is the object's (log-odds
+        above ``colour_min_log_odds``)."""
+        rgb = np.round(place.colours[keep] * 255).astype(np.uint8)
+        return float((colours.score(rgb) > self.params.colour_min_log_odds).mean()) if len(rgb) else 0.0
+
     @staticmethod
     def _subset(place: ObjectModel, keep: np.ndarray) -> ObjectModel:
-        """The points of ``place`` selected by ``keep`` (bool mask or indices), as a model of their own."""
-        out = ObjectModel(place.voxel, 1)
-        out.add(place.points[keep], place.normals[keep])
+        """The points of ``place`` selected by ``keep`` (bool mask or indices), as a model of their own (with
+        their colours if ``place`` is coloured)."""
+        out = ObjectModel(place.voxel, 1, coloured=place.coloured)
+        out.add(place.points[keep], place.normals[keep], colours=place.colours[keep] if place.coloured else None)
         out.rebuild()
         return out
 
@@ -1330,7 +1343,7 @@ class GeometricTracker:
                 sampled_after = range(span[1] + guard, min(T, span[1] + guard + window), stride)
                 after = self._returned(video, before, sampled_after)
                 if after is None:
-                    after = self._place_after(video, ends, sampled_after, sampled_before, radius + p.arrive_search_m)
+                    after = self._place_after(video, ends, sampled_after, sampled_before, radius + p.arrive_search_m, colours)
         masked = 0
         # outside the detected span, the object is in the hand from the last frame it is seen in its place before
         # until the first it is seen in its place after (each within held_margin_s): the last resting-place

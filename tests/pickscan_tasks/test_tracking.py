@@ -439,6 +439,27 @@ def test_nearest_piece_prefers_a_large_piece_near_the_centre_to_the_largest():
     assert _tracker()._nearest_piece([(place(np.zeros((0, 3))), centre, None)], 0.5) is None
 
 
+def test_only_pieces_of_the_objects_colour_compete_for_the_place_after_if_any_is():
+    from pickscan_tasks.tracking import ObjectModel
+
+    red, yellow = np.array([200, 30, 30], np.uint8), np.array([220, 200, 40], np.uint8)
+    colours = ColourModel.learn(np.tile(red, (50, 1)), np.tile(yellow, (50, 1)), 8)  # the object red, around it yellow
+    place = ObjectModel(0.001, 1, coloured=True)
+    line = lambda x0, n: np.stack([x0 + 0.01 * np.arange(n), np.zeros(n), np.zeros(n)], axis=1)  # noqa: E731
+    # a red 4-point piece (one point yellow: 3/4 of the object's colour) and a yellow 10-point one (the next
+    # object lifted into view); the place after takes the largest piece (fraction 1)
+    rgb = np.concatenate([np.tile(red / 255.0, (3, 1)), [yellow / 255.0], np.tile(yellow / 255.0, (10, 1))])
+    place.add(np.concatenate([line(0.0, 4), line(0.3, 10)]), np.tile([0.0, 0.0, 1.0], (14, 1)), colours=rgb)
+    place.rebuild()
+    tracker = _tracker(place_colour_fraction=0.5)
+    chosen = tracker._nearest_piece([(place, np.zeros(3), None)], 1.0, colours)
+    assert len(chosen) == 4 and chosen.points[:, 0].max() < 0.05
+    np.testing.assert_allclose(np.sort(chosen.colours[:, 1]), np.sort(rgb[:4, 1]))  # the subset keeps its colours
+    assert len(tracker._nearest_piece([(place, np.zeros(3), None)], 1.0)) == 10  # no colours: the largest
+    # 3/4 of the red piece's points are red: asked for more, no piece qualifies and all compete again
+    assert len(_tracker(place_colour_fraction=0.8)._nearest_piece([(place, np.zeros(3), None)], 1.0, colours)) == 10
+
+
 def test_the_piece_vanishing_most_clearly_wins_over_a_nearer_one():
     from pickscan_tasks.tracking import ObjectModel
 
