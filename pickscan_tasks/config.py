@@ -376,9 +376,9 @@ class TrackingParams(Section):
     against the frame's intensity where they project) beside the geometric ones, in metres^2 per intensity^2
     (intensity in [0, 1]); 0 leaves it out. With 0.01: paper-1 s0's mustard bottle's median rotation error 111 ->
     7.9 deg and its reconstruction's chamfer 1.16 -> 0.40 cm; over the twelve scans' objects the share of in-hand
-    poses within 1 cm and 5 deg 0.024 -> 0.046, the masks unchanged (interaction IoU 0.7982 -> 0.7976). Not the
-    default: paper-1 s1's mug then takes the mustard bottle, lifted 3 s after the mug's track ends, for its
-    place after (680 wrong-object frames), and the tracker tests' slab lifts 16.1 instead of 15 cm."""
+    poses within 1 cm and 5 deg 0.024 -> 0.046, the masks unchanged (interaction IoU 0.7982 -> 0.7975 beside the
+    place colour gate, ``place_colour_fraction``). Not the default: wrong-object frames 199 -> 219 (lego-grid s0's
+    white brick 8 -> 30), and the tracker tests' slab lifts 16.1 instead of 15 cm."""
 
     icp_photometric_huber: float = Field(0.05, gt=0)
     """The photometric residual's Huber threshold (intensity in [0, 1])."""
