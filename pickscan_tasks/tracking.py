@@ -8,9 +8,10 @@ The object is rigid, the camera poses are known and the object only moves while 
   grid);
 * **interaction**: from the best frame forwards to the interaction's end and backwards to its start, the
   object's pose is tracked frame to frame by ICP of the model's visible points against the depth near the
-  predicted silhouette (arm pixels excluded), coloured (the texture holds the turns the depth cannot see) or
-  depth-only, predicted with constant velocity; each frame's candidate mask near the predicted silhouette adds
-  points (and their colours) to the model, so it covers the sides the hand turns into view;
+  predicted silhouette (arm pixels excluded), depth-only, with a photometric residual beside it, or Open3D's
+  coloured ICP (the texture holds the turns the depth cannot see), predicted with constant velocity; each
+  frame's candidate mask near the predicted silhouette adds points (and their colours) to the model, so it
+  covers the sides the hand turns into view;
 * **rest**: outside the tracked span the first (last) tracked pose is held where the resting place before
   (after) it matches the model placed there, and unknown otherwise; a later handling of the same object is its
   own detection, merged by non-maximum suppression;
