@@ -663,10 +663,16 @@ def nearest_within_into(queries: np.ndarray, points: np.ndarray, cell_start: np.
 
 
 @numba.njit(cache=True, nogil=True)
+def _huber_weight(r: float, huber: float) -> float:
+    """The Huber weight of residual ``r``: 1 within ``huber`` of 0, ``huber / |r|`` beyond."""
+    return 1.0 if abs(r) <= huber else huber / abs(r)
+
+
+@numba.njit(cache=True, nogil=True)
 def _add_point_to_plane_pair(qx: float, qy: float, qz: float, nx: float, ny: float, nz: float, r: float, huber: float, J: np.ndarray, A: np.ndarray, b: np.ndarray) -> None:
     """Add one pair's Huber-weighted point-to-plane row to the upper triangle of ``A`` and to ``b``: point q, the
     target's normal n, residual ``r = (q - p) . n``, ``J = [q x n, n]`` (``J`` is scratch, (6,))."""
-    w = 1.0 if abs(r) <= huber else huber / abs(r)
+    w = _huber_weight(r, huber)
     J[0] = qy * nz - qz * ny
     J[1] = qz * nx - qx * nz
     J[2] = qx * ny - qy * nx
@@ -893,7 +899,7 @@ def photometric_system_add(x: np.ndarray, index: np.ndarray, M: int, intensity: 
         J[1] = Z * gx - X * gz
         J[2] = X * gy - Y * gx
         J[3], J[4], J[5] = gx, gy, gz
-        s = weight * (1.0 if abs(r) <= huber else huber / abs(r))
+        s = weight * _huber_weight(r, huber)
         rows += 1
         for p in range(6):
             b[p] -= s * J[p] * r

@@ -353,11 +353,11 @@ def icp_to_segment(
         x = model @ T[:3, :3].T + T[:3, 3]
         _, idx = tree.query(x, distance_upper_bound=gate_m)
         inliers = paired_icp_system_into(x, idx, target, normals, HUBER_M, point_weight, A, b)
+        if inliers < 10:
+            break
         if photometric is not None:
             image = photometric.image
             photometric_system_add(x, idx, len(target), photometric.intensity, image.image, image.grad_u, image.grad_v, image.K, photometric.huber, photometric.weight, A, b)
-        if inliers < 10:
-            break
         try:
             step = np.linalg.solve(A + 1e-6 * np.eye(6), b)
         except np.linalg.LinAlgError:
@@ -1006,7 +1006,8 @@ class GeometricTracker:
                 score = float(strength[keep].mean()) if strength is not None else 0.0
                 pieces.append((int(keep.sum()), -score, float(np.linalg.norm(place.points[keep] - centre, axis=1).min()), place, keep))
         if colours is not None:
-            pieces = [pc for pc in pieces if self._colour_share(pc[3], pc[4], colours) >= self.params.place_colour_fraction] or pieces
+            own = [pc for pc in pieces if self._colour_fraction(np.round(pc[3].colours[pc[4]] * 255).astype(np.uint8), colours) >= self.params.place_colour_fraction]
+            pieces = own or pieces
         if not pieces:
             return None
         biggest = max(n for n, *_ in pieces)
@@ -1125,12 +1126,6 @@ class GeometricTracker:
         back = on.any(axis=0) & (on.sum(axis=0) >= self.params.stay_fraction * (on | through).sum(axis=0))
         return self._subset(before, back) if back.sum() >= self.params.return_fraction * len(before) else None
 
-    def _colour_share(self, place: ObjectModel, keep: np.ndarray, colours: ColourModel) -> float:
-        """The share of a coloured place's points selected by ``keep`` whose colour is the object's (log-odds
-        above ``colour_min_log_odds``)."""
-        rgb = np.round(place.colours[keep] * 255).astype(np.uint8)
-        return float((colours.score(rgb) > self.params.colour_min_log_odds).mean()) if len(rgb) else 0.0
-
     @staticmethod
     def _subset(place: ObjectModel, keep: np.ndarray) -> ObjectModel:
         """The points of ``place`` selected by ``keep`` (bool mask or indices), as a model of their own (with
@@ -1229,7 +1224,7 @@ class GeometricTracker:
         held pieces can miss it where the fingers part it from the hand's reach); None when neither shows it."""
         held = self._held(frame, colours)
         cand = self._with_candidate(frame, None, colours)
-        if cand is None or self._colour_fraction(frame, cand, colours) < 0.5:
+        if cand is None or self._colour_fraction(frame.rgb[cand], colours) < 0.5:
             return held
         return cand if held is None else cand | held
 
@@ -1243,14 +1238,14 @@ class GeometricTracker:
         if colours is None or p.candidate_colour_fraction <= 0 or not candidate.any():
             return candidate
         own = candidate & ~arm_margin(frame.arm, p.arm_dilation_px)
-        if not own.any() or self._colour_fraction(frame, own, colours) >= p.candidate_colour_fraction:
+        if not own.any() or self._colour_fraction(frame.rgb[own], colours) >= p.candidate_colour_fraction:
             return candidate
         return np.zeros_like(candidate)
 
-    def _colour_fraction(self, frame: Frame, mask: np.ndarray, colours: ColourModel) -> float:
-        """The fraction of the (non-empty) ``mask``'s pixels of the object's ``colours``: log-odds, object vs
-        surroundings, above ``colour_min_log_odds``."""
-        return float((colours.score(frame.rgb[mask]) > self.params.colour_min_log_odds).mean())
+    def _colour_fraction(self, rgb: np.ndarray, colours: ColourModel) -> float:
+        """The fraction of (N,3) uint8 colours (N > 0: a mask's pixels, a place's voxels) that are the object's
+        ``colours``: log-odds, object vs surroundings, above ``colour_min_log_odds``."""
+        return float((colours.score(rgb) > self.params.colour_min_log_odds).mean())
 
     def _hand_colours(self, video: VideoSource, seed: TrackSeed, colours: ColourModel | None) -> HandColours | None:
         """The colour models that tell the hand from this object (:class:`HandColours`); None without the arm
