@@ -621,6 +621,13 @@ class TrackingParams(Section):
     initial scene in pieces that come this close to the arm (the object in the hand; twice s0: 0.42 mean
     IoU on the mug's frames that were empty)."""
 
+    held_beside_fraction: float = Field(0.5, gt=0, le=1)
+    """A held piece (:attr:`held_reach_px`) of which at least this fraction of pixels lies on the surface of
+    what rests beside the object (put down off the initial scene by earlier interactions, still there when
+    this one starts and staying through it) is that neighbour, not the object: the hand reaching past it to
+    lift the object, or holding the object beside it (paper-1 s2's foam brick, lifted from beside the mug put
+    down there earlier, both dark red). 1 keeps only pieces entirely on it out."""
+
     held_depth_m: float = Field(0.25, gt=0)
     """Held pieces and the candidate's pixels in an interaction frame lie within this many metres in depth of
     the hand's median depth (its fingertip rows): the background is off the initial scene too where the static

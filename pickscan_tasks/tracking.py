@@ -1083,21 +1083,40 @@ class GeometricTracker:
         empty_late = (through & (frame >= within) & (frame < first_on)).any(axis=0)
         return on.any(axis=0) & ~empty_late & (states_before == -1).any(axis=0) & ~(states_before == 1).any(axis=0)
 
-    def _place_before(self, video: VideoSource, centres: list, frames: range, during: range, reach: float) -> ObjectModel | None:
-        """Where the object rested before the interaction: points within ``reach`` of each of ``centres`` (world,
-        None = unknown) seen in ``frames`` (before the interaction), still there at the end of them
-        (:meth:`_still_there`) and vanishing in ``during`` (:meth:`_vanishing`); of the large pieces over the
-        centres the one vanishing most clearly, then the nearest (:meth:`_nearest_piece`)."""
-        places = []
+    def _place_before(self, video: VideoSource, centres: list, frames: range, during: range, reach: float) -> tuple[ObjectModel | None, ObjectModel | None]:
+        """Where the object rested before the interaction, and what rests beside it then.
+
+        The place: points within ``reach`` of each of ``centres`` (world, None = unknown) seen in ``frames``
+        (before the interaction), still there at the end of them (:meth:`_still_there`) and vanishing in
+        ``during`` (:meth:`_vanishing`); of the large pieces over the centres the one vanishing most clearly, then
+        the nearest (:meth:`_nearest_piece`). Beside it: the points among them off the initial scene, still there
+        and not vanishing, apart from the place (farther than ``place_link_m``): objects put down there by
+        earlier interactions, which the hand's reach can take for the held object (paper-1 s2's mug, dark red
+        like the foam brick lifted from beside it); None when there are none."""
+        p = self.params
+        places, others = [], []
         for c in centres:
             if c is not None:
                 place = self._place(video, frames, c, reach, off_scene=False)
-                settle = int(np.ceil(self.params.settle_s * video.fps / max(frames.step, 1)))
+                settle = int(np.ceil(p.settle_s * video.fps / max(frames.step, 1)))
                 off_scene = video.scene_distance(place.points) >= self.heights.off_scene_m
                 vanished, strength = self._vanishing(self._states(video, place, during))
-                keep = self._still_there(self._states(video, place, frames), settle, off_scene) & vanished
-                places.append((self._subset(place, keep), c, strength[keep]))
-        return self._nearest_piece(places, self.params.place_piece_fraction)
+                still = self._still_there(self._states(video, place, frames), settle, off_scene)
+                places.append((self._subset(place, still & vanished), c, strength[still & vanished]))
+                beside = still & off_scene & ~vanished
+                others.append((place.points[beside], place.normals[beside]))
+        before = self._nearest_piece(places, p.place_piece_fraction)
+        points = np.concatenate([pts for pts, _ in others]) if others else np.zeros((0, 3))
+        normals = np.concatenate([n for _, n in others]) if others else np.zeros((0, 3))
+        if before is not None and len(points) and before.tree is not None:
+            d, _ = before.tree.query(points, distance_upper_bound=p.place_link_m)
+            points, normals = points[~np.isfinite(d)], normals[~np.isfinite(d)]
+        if not len(points):
+            return before, None
+        resting = ObjectModel(p.place_voxel_m, 1)
+        resting.add(points, normals)
+        resting.rebuild()
+        return before, resting
 
     def _place_after(self, video: VideoSource, centres: list, frames: range, frames_before: range, reach: float, colours: ColourModel | None) -> ObjectModel | None:
         """Where the object rests after the interaction, put down off the initial scene: points within ``reach``
@@ -1205,8 +1224,10 @@ class GeometricTracker:
         with np.errstate(invalid="ignore"):
             return np.abs(frame.depth - np.median(depth)) <= self.params.held_depth_m
 
-    def _held(self, frame: Frame, colours: ColourModel) -> np.ndarray | None:
-        """An interaction frame's mask from colour alone (:func:`held_by_colour`); None when it is too small."""
+    def _held(self, video: VideoSource, frame: Frame, colours: ColourModel, beside: ObjectModel | None) -> np.ndarray | None:
+        """An interaction frame's mask from colour alone (:func:`held_by_colour`), without the pieces lying
+        mostly on what rests ``beside`` the object (world points, :meth:`_place_before`); None when it is too
+        small."""
         p = self.params
         arm = arm_margin(frame.arm, p.arm_dilation_px)
         hand = fingertip_mask(arm, p.hand_band)
@@ -1216,13 +1237,34 @@ class GeometricTracker:
         if at_hand is not None:
             moved &= at_hand
         mask = held_by_colour(frame.rgb, moved, arm, hand, colours, p.held_reach_px, p.colour_min_log_odds)
+        if beside is not None and mask.any():
+            mask &= ~self._pieces_on(video, frame, mask, beside, p.held_beside_fraction)
         return mask if mask.sum() >= p.min_mask_px else None
 
-    def _carried(self, frame: Frame, colours: ColourModel) -> np.ndarray | None:
+    def _pieces_on(self, video: VideoSource, frame: Frame, mask: np.ndarray, resting: ObjectModel, fraction: float) -> np.ndarray:
+        """(h,w) bool: the 8-connected pieces of ``mask`` of which at least ``fraction`` of the pixels have their
+        measured point within ``surface_tolerance_m`` of a point of ``resting`` (world)."""
+        v, u = np.nonzero(mask)
+        depth = frame.depth[v, u].astype(np.float32)
+        cam = unit_rays(video.K, video.h, video.w)[v * video.w + u] * depth[:, None]
+        ok = np.isfinite(depth)
+        on = np.zeros(len(v), bool)
+        if ok.any() and resting.tree is not None:
+            world = cam[ok].astype(np.float64) @ frame.camera[:3, :3].T + frame.camera[:3, 3]
+            d, _ = resting.tree.query(world, distance_upper_bound=self.params.surface_tolerance_m)
+            on[ok] = np.isfinite(d)
+        labels, n = ndimage.label(mask, structure=np.ones((3, 3), bool))
+        pieces = labels[v, u]
+        lying = np.bincount(pieces[on], minlength=n + 1) >= fraction * np.maximum(np.bincount(pieces, minlength=n + 1), 1)
+        lying[0] = False
+        return lying[labels]
+
+    def _carried(self, video: VideoSource, frame: Frame, colours: ColourModel, beside: ObjectModel | None) -> np.ndarray | None:
         """The mask of an object carried outside the detected span: what the hand holds of its colour
-        (:meth:`_held`), joined by the candidate at the fingertips when most of that is of its colour too (the
-        held pieces can miss it where the fingers part it from the hand's reach); None when neither shows it."""
-        held = self._held(frame, colours)
+        (:meth:`_held`, ``beside`` as there), joined by the candidate at the fingertips when most of that is of
+        its colour too (the held pieces can miss it where the fingers part it from the hand's reach); None when
+        neither shows it."""
+        held = self._held(video, frame, colours, beside)
         cand = self._with_candidate(frame, None, colours)
         if cand is None or self._colour_fraction(frame.rgb[cand], colours) < 0.5:
             return held
@@ -1305,7 +1347,7 @@ class GeometricTracker:
         best = video.frame(seed.best_frame)
         colours = learn_object_colours(best.rgb, seed.mask, arm_margin(best.arm, p.arm_dilation_px), (p.colour_gap_px, p.colour_surround_px), p.colour_bins)
         hand_colours = self._hand_colours(video, seed, colours)
-        before = after = None
+        before = after = beside = None
         span = (seed.start, seed.end)  # the frames tracked in the hand: the interaction and its extensions
         if origin is not None and len(model):
             b = seed.best_frame
@@ -1334,7 +1376,7 @@ class GeometricTracker:
             ends = [poses[known[-1], :3, 3] if known.size else None, self._candidate_centre(video, range(seed.end, seed.start - 1, -1), colours)]
             lo = max(0, span[0] - guard - window)
             sampled_before = range(lo, max(lo, span[0] - guard), stride)
-            before = self._place_before(video, starts, sampled_before, range(span[0] + guard, span[1] + 1, stride), radius + p.place_search_m)
+            before, beside = self._place_before(video, starts, sampled_before, range(span[0] + guard, span[1] + 1, stride), radius + p.place_search_m)
             if span[1] + guard < T:
                 sampled_after = range(span[1] + guard, min(T, span[1] + guard + window), stride)
                 after = self._returned(video, before, sampled_after)
@@ -1373,7 +1415,7 @@ class GeometricTracker:
                         poses[t] = np.nan
                     tracked = mask is not None
                     mask = self._with_candidate(frame, mask, colours)
-                    held = self._held(frame, colours) if colours is not None else None
+                    held = self._held(video, frame, colours, beside) if colours is not None else None
                     if held is not None:
                         mask = held if mask is None else mask | held
                     if not tracked and (mask is None or t > seed.best_frame):
@@ -1402,7 +1444,7 @@ class GeometricTracker:
                         # in the hand (before it left its place, or once it is back, the hand may hold another
                         # object of its colour), whether its place is seen through or not seen at all (the hand
                         # carrying it hides the place: paper-1 s0's brick, carried 145 frames past the detected end)
-                        mask = self._carried(frame, colours)
+                        mask = self._carried(video, frame, colours, beside)
                 if mask is not None:
                     hand = self._hand(frame, hand_colours)
                     off_scene = ~(np.asarray(frame.distance, np.float32) < self.heights.off_scene_m)  # moved, or no depth
@@ -1436,7 +1478,8 @@ class GeometricTracker:
         seconds, cpu = time.perf_counter() - started, time.thread_time() - cpu_started
         self.stats.update(frames=T, seconds=round(seconds, 3), frames_per_s=round(T / max(seconds, 1e-9), 1), cpu_s=round(cpu, 3),
                           frames_per_cpu_s=round(T / max(cpu, 1e-9), 1), model_points=len(model), mask_frames=masked,
-                          off_scene_m=round(self.heights.off_scene_m, 4), span=[int(span[0]), int(span[1])], before_points=len(before) if before is not None else 0, after_points=len(after) if after is not None else 0)
+                          off_scene_m=round(self.heights.off_scene_m, 4), span=[int(span[0]), int(span[1])], before_points=len(before) if before is not None else 0, after_points=len(after) if after is not None else 0,
+                          beside_points=len(beside) if beside is not None else 0)
         return poses
 
     def _rest_poses(self, model: ObjectModel, poses: np.ndarray, span: tuple[int, int], before: ObjectModel | None, after: ObjectModel | None) -> None:

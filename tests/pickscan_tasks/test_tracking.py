@@ -9,6 +9,7 @@ from scipy import ndimage
 
 from pickscan_tasks.arm import LUMA_BINS, ColourModel, colour_bins
 from pickscan_tasks.config import TrackingParams
+from pickscan_tasks.masks import dilate_square
 from pickscan_tasks.tracking import (
     Frame,
     GeometricTracker,
@@ -17,6 +18,7 @@ from pickscan_tasks.tracking import (
     Photometric,
     TrackSeed,
     _responsible,
+    camera_points,
     coloured_icp_to_segment,
     grow_by_colour,
     held_by_colour,
@@ -398,14 +400,54 @@ def test_what_the_hand_holds_is_at_the_hands_depth():
     tracker = _tracker(arm_dilation_px=0, held_reach_px=2, colour_min_log_odds=0.5, min_mask_px=1, hand_band=1.0)
     wall = np.zeros_like(truth)
     wall[9:14, 10:14] = True
-    assert (tracker._held(f, colours) == truth).all()  # the wall, 1.5 m behind the hand, is not held
-    assert (_tracker(arm_dilation_px=0, held_reach_px=2, colour_min_log_odds=0.5, min_mask_px=1, hand_band=1.0, held_depth_m=2.0)._held(f, colours) == truth | wall).all()
+    assert (tracker._held(None, f, colours, None) == truth).all()  # the wall, 1.5 m behind the hand, is not held
+    assert (_tracker(arm_dilation_px=0, held_reach_px=2, colour_min_log_odds=0.5, min_mask_px=1, hand_band=1.0, held_depth_m=2.0)._held(None, f, colours, None) == truth | wall).all()
     # the candidate blob at the fingertips can take in the unseen wall too: it keeps the hand's depth
     f.candidate = truth | wall
     assert (tracker._with_candidate(f, None, None) == truth).all()
     f.depth = np.where(arm, np.nan, depth).astype(np.float32)  # a hand without depth: nothing to compare with
     assert (tracker._with_candidate(f, None, None) == truth | wall).all()
 
+
+
+class _IntrinsicsVideo:
+    """A VideoSource stand-in with intrinsics and size only."""
+
+    def __init__(self, K: np.ndarray, h: int, w: int) -> None:
+        self.K, self.h, self.w = K, h, w
+
+
+def test_a_held_piece_on_what_rests_beside_the_object_is_not_held():
+    rgb, truth = _colour_case()
+    colours = learn_object_colours(rgb, truth, np.zeros_like(truth), (2, 4), bins=32)
+    arm = np.zeros_like(truth)
+    arm[3:9, 10:12] = True  # the hand, right of the square
+    neighbour = np.zeros_like(truth)
+    neighbour[9:13, 10:14] = True  # an object of its colour resting below the hand (and the blob), 16 pixels
+    rgb[neighbour] = OBJECT_RGB
+    depth = np.full(truth.shape, 0.55, np.float32)
+    f = Frame(depth=depth, arm=arm, candidate=np.zeros_like(truth), distance=np.full(truth.shape, 1.0, np.float16), camera=np.eye(4), rgb=rgb)
+    video = _IntrinsicsVideo(np.array([[20.0, 0.0, 6.5], [0.0, 20.0, 6.5], [0.0, 0.0, 1.0]]), 14, 14)
+    points = camera_points(depth, video.K)
+
+    def resting(rows: slice) -> ObjectModel:
+        """The world points (camera = world) of the neighbour's pixels in ``rows``."""
+        seen = np.zeros_like(truth)
+        seen[rows] = neighbour[rows]
+        model = ObjectModel(0.001, 1)
+        model.add(points[seen].astype(np.float64), np.tile([0.0, 0.0, -1.0], (int(seen.sum()), 1)))
+        model.rebuild()
+        return model
+
+    tracker = _tracker(arm_dilation_px=0, held_reach_px=2, colour_min_log_odds=0.5, min_mask_px=1, hand_band=1.0)
+    assert (tracker._held(video, f, colours, None) == truth | neighbour).all()  # nothing known beside it: both held
+    assert (tracker._held(video, f, colours, resting(slice(9, 13))) == truth).all()
+    assert (tracker._held(video, f, colours, resting(slice(9, 11))) == truth).all()  # 8 of its 16 pixels on it
+    assert (tracker._held(video, f, colours, resting(slice(9, 10))) == truth | neighbour).all()  # 4 of 16: below 0.5
+    far = ObjectModel(0.001, 1)
+    far.add(points[neighbour].astype(np.float64) + [0.0, 0.0, 0.05], np.tile([0.0, 0.0, -1.0], (16, 1)))
+    far.rebuild()
+    assert (tracker._held(video, f, colours, far) == truth | neighbour).all()  # 5 cm behind: not its surface
 
 # ------------------------------------------------------------------ resting places from per-point view states
 # states: rows are frames in time order, columns points; 1 seen on the point, -1 seen through it, 0 not seen
@@ -1051,6 +1093,47 @@ def test_a_held_objects_colour_growth_leaves_a_resting_neighbour_of_its_colour()
     masks, iou = _track(scene, seed, TrackingParams(moved_fraction=2.0))
     # never taken for moved, the growth takes the whole neighbour, 10 columns (measured IoU 0.55)
     assert min((masks[t] & scene.neighbour(t)).sum() for t in beside) > 8 * rows and iou[beside].max() < 0.6
+
+
+
+class _PutDownNeighbourScene(_Scene):
+    """A slab of the object's colour (put down by an earlier interaction: off the initial scene) rests 4 cm
+    right of the object's first place all along, level with it; during the interaction the hand holds the
+    object from below (5 rows, 10 cm in front), reaching on under the slab."""
+
+    def neighbour(self, t: int) -> np.ndarray:
+        x, y = self.plane_xy(t)
+        return (x > SQUARE + 0.04) & (x <= SQUARE + 0.12) & (np.abs(y) <= SQUARE)
+
+    def hand(self, t: int) -> np.ndarray:
+        obj = self.truth(t)
+        hand = np.zeros_like(obj)
+        if START <= t <= END and obj.any():
+            bottom = np.flatnonzero(obj.any(axis=1)).max()
+            cols = np.flatnonzero(obj.any(axis=0) | self.neighbour(t).any(axis=0))
+            hand[bottom + 1 : bottom + 6, cols.min() : cols.max() + 1] = True
+        return hand
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        slab = self.neighbour(t)
+        f.depth[slab], f.distance[slab], f.rgb[slab] = OBJECT_Z, 0.5, OBJECT_RGB
+        return _paint_hand(f, self.hand(t))
+
+
+def test_the_held_pieces_leave_what_was_put_down_beside_the_object(monkeypatch):
+    scene = _PutDownNeighbourScene()
+    seed = TrackSeed(id=0, start=START, end=END, best_frame=BEST, mask=scene.frame(BEST).candidate)
+    params = TrackingParams(place_window_s=2.0)
+    masks, iou = _track(scene, seed, params)
+    assert not any((masks[t] & scene.neighbour(t)).any() for t in range(T)) and iou.min() >= 0.9  # measured 1.00
+    # knowing nothing of what rests beside the object, its held pieces take the slab while the fingertips are
+    # near it (measured frames 24-31, IoU 0.57-0.84)
+    place_before = GeometricTracker._place_before
+    monkeypatch.setattr(GeometricTracker, "_place_before", lambda self, *a: (place_before(self, *a)[0], None))
+    masks, iou = _track(scene, seed, params)
+    taken = [t for t in range(T) if (masks[t] & scene.neighbour(t)).any()]
+    assert len(taken) >= 5 and iou[taken].max() < 0.9
 
 
 def test_middle_extent_is_the_second_principal_spread():
