@@ -512,6 +512,26 @@ def in_front_of(mask: np.ndarray, depth: np.ndarray, margin_m: float, bleed_px: 
         return (depth < np.percentile(own, 5) - margin_m) & ~dilate_square(mask, bleed_px)
 
 
+def occluder_holes(holes: np.ndarray, front: np.ndarray, own: np.ndarray) -> np.ndarray:
+    """(h,w) bool: the pixels of ``holes`` in 8-connected pieces whose outline (the pixels 8-adjacent to them)
+    touches more pixels of ``front`` than of ``own``: depth lost on something in front of the object, not on
+    the object. An outline pixel beside two pieces counts for the one of the larger label.
+
+    Args:
+        holes: (h,w) bool pixels without depth.
+        front: (h,w) bool pixels of what stands in front of the object.
+        own: (h,w) bool the object's pixels.
+    """
+    if not front.any() or not holes.any():
+        return np.zeros_like(holes)
+    n, labels = cv2.connectedComponents(holes.astype(np.uint8), connectivity=8)
+    ring = dilate_square(holes, 1) & ~holes
+    grown = cv2.dilate(labels.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int64)  # an outline pixel's piece
+    occluder = np.bincount(grown[ring & front], minlength=n) > np.bincount(grown[ring & own], minlength=n)
+    occluder[0] = False
+    return occluder[labels]
+
+
 def held_by_colour(rgb: np.ndarray, moved: np.ndarray, arm: np.ndarray, hand: np.ndarray, colours: ColourModel, reach_px: int, min_log_odds: float) -> np.ndarray:
     """The object-coloured pieces off the initial scene that touch the hand: what a hand holds when neither
     the tracked pose nor the candidate shows it.
@@ -1195,24 +1215,14 @@ class GeometricTracker:
         return out, False
 
     def _occluder_holes(self, view: _View, holes: np.ndarray, near: np.ndarray) -> np.ndarray:
-        """The pixels of ``holes`` (crop, bool: no depth within the silhouette) in 8-connected pieces whose outline
-        touches more pixels of the silhouette in front of the rendered surface (by more than
-        ``surface_tolerance_m``, not arm) than of the object's surface ``near``: the depth lost on an occluder
-        (clutter s0's soup can, in front of the brick resting behind it, whose silhouette spans the can's dark
-        print). An outline pixel beside two pieces counts for the one of the larger label."""
+        """The pixels of ``holes`` (crop, bool: no depth within the silhouette) lost on an occluder
+        (:func:`occluder_holes`): the silhouette's pixels in front of the rendered surface (by more than
+        ``surface_tolerance_m``, not arm) against the object's surface ``near`` (clutter s0's soup can, in
+        front of the brick resting behind it, whose silhouette spans the can's dark print)."""
         z = view.points[..., 2]
         with np.errstate(invalid="ignore"):
             front = np.isfinite(view.rendered) & np.isfinite(z) & ~view.arm & (z < view.rendered - self.params.surface_tolerance_m)
-        if not front.any() or not holes.any():
-            return np.zeros_like(holes)
-        n, labels = cv2.connectedComponents(holes.astype(np.uint8), connectivity=8)
-        ring = dilate_square(holes, 1) & ~holes
-        grown = cv2.dilate(labels.astype(np.float32), np.ones((3, 3), np.uint8)).astype(np.int64)  # an outline pixel's piece
-        by_front = np.bincount(grown[ring & front], minlength=n)
-        by_near = np.bincount(grown[ring & near], minlength=n)
-        occluder = by_front > by_near
-        occluder[0] = False
-        return occluder[labels]
+        return occluder_holes(holes, front, near)
 
     def _at_hand_depth(self, frame: Frame, hand: np.ndarray) -> np.ndarray | None:
         """(h,w) bool: pixels within ``held_depth_m`` in depth of the median depth of the ``hand`` pixels (what the
@@ -1457,9 +1467,19 @@ class GeometricTracker:
                         # the object's pixels in that margin from the hand's; never onto what stands in front,
                         # nor, in the hand, onto the resting things beside it (but within its outline's bleed);
                         # put down, the object's own pixels near the table are within rho of the scene
-                        blocked = frame.arm | hand | in_front_of(mask, frame.depth, p.colour_front_m, p.colour_front_bleed_px)
+                        front = in_front_of(mask, frame.depth, p.colour_front_m, p.colour_front_bleed_px)
+                        if not moved and not in_hand:
+                            # resting where the static phase saw it, the object is not what moved since: that
+                            # passes in front of it (paper-2 s2's soup can, carried before the sugar box)
+                            with np.errstate(invalid="ignore"):
+                                front |= (np.asarray(frame.distance, np.float32) >= self.heights.off_scene_m) & ~dilate_square(mask, p.colour_front_bleed_px)
+                        blocked = frame.arm | hand | front
                         if moved and in_hand:
                             blocked |= ~off_scene & ~dilate_square(mask, p.colour_front_bleed_px)
+                        # nor onto the depth lost on what stands in front, not the hand (the soup can's: 168 of
+                        # the 245 pixels the growth took from it in one frame)
+                        no_depth = ~np.isfinite(frame.depth) & ~mask & ~blocked & dilate_square(mask, p.colour_ring_px)
+                        blocked |= occluder_holes(no_depth, front & ~frame.arm & ~hand, mask)
                         mask = grow_by_colour(mask, frame.rgb, blocked, colours, p.colour_ring_px, p.colour_min_log_odds)
                     mask = mask & ~hand
                     if moved:

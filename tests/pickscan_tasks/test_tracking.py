@@ -987,6 +987,49 @@ def test_holes_in_the_depth_of_an_occluder_are_not_the_objects():
     assert not _tracker()._occluder_holes(view, holes, np.isfinite(rendered) & np.isfinite(view.points[..., 2])).any()
 
 
+
+class _PassingInFrontScene(_Scene):
+    """In frames 4-10, while the object rests, something of its colour passes in front of it on the right
+    (``front_z`` from the camera, moved: off the initial scene) whose depth is lost where it covers the
+    object's right edge and beside it (columns 34-45), and measured around that (a 3-pixel frame of it)."""
+
+    def __init__(self, front_z: float) -> None:
+        super().__init__()
+        self.front_z = front_z
+
+    def passing(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """(h,w) bool: the pixels without depth, and the measured frame around them."""
+        lost, seen = np.zeros((H, W), bool), np.zeros((H, W), bool)
+        if 4 <= t <= 10:
+            seen[15:33, 34:49] = True
+            lost[18:30, 34:46] = True
+        return lost, seen & ~lost
+
+    def frame(self, t: int) -> Frame:
+        f = super().frame(t)
+        lost, seen = self.passing(t)
+        f.depth[seen], f.distance[seen], f.rgb[seen] = self.front_z, 0.5, (120, 120, 120)
+        f.depth[lost], f.distance[lost], f.rgb[lost] = np.nan, np.nan, OBJECT_RGB
+        return f
+
+
+@pytest.mark.parametrize("front_z", [0.3, OBJECT_Z - 0.03])
+def test_the_colour_growth_leaves_the_lost_depth_of_what_passes_in_front(front_z, monkeypatch):
+    # 3 cm in front is nearer than the object by less than colour_front_m: moved since the static phase, it
+    # is not the resting object's all the same
+    import pickscan_tasks.tracking as tracking
+
+    scene = _PassingInFrontScene(front_z)
+    seed = TrackSeed(id=0, start=START, end=END, best_frame=BEST, mask=scene.frame(BEST).candidate)
+    visible = list(range(4, 11))
+    lost = [scene.passing(t)[0] & ~scene.truth(t) for t in visible]  # 96 pixels a frame
+    masks, iou = _track(scene, seed, TrackingParams())
+    assert not any((masks[t] & off).any() for t, off in zip(visible, lost)) and iou[visible].min() >= 0.9  # measured 1.00
+    # taking every object-coloured pixel without depth, the growth took the lost depth beside the object too
+    monkeypatch.setattr(tracking, "occluder_holes", lambda holes, front, own: np.zeros_like(holes))
+    masks, iou = _track(scene, seed, TrackingParams())
+    assert all((masks[t] & off).sum() >= 0.9 * off.sum() for t, off in zip(visible, lost)) and iou[visible].max() < 0.7
+
 class _ReachingPastScene(_Scene):
     """The detected span starts 6 frames before the lift; in them the blob at the fingertips is a green object,
     moved there earlier (off the initial scene), to the right of the red object still resting in its place."""
