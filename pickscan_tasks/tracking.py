@@ -1457,7 +1457,8 @@ class GeometricTracker:
                         mask = self._carried(video, frame, colours, beside)
                 if mask is not None:
                     hand = self._hand(frame, hand_colours)
-                    off_scene = ~(np.asarray(frame.distance, np.float32) < self.heights.off_scene_m)  # moved, or no depth
+                    distance = np.asarray(frame.distance, np.float32)
+                    off_scene = ~(distance < self.heights.off_scene_m)  # moved, or no depth
                     # the object is off its place (in the hand, or put down elsewhere) when most of its mask is
                     # off the initial scene; what is still where the static phase saw it is then something else
                     moved = bool(off_scene[mask].mean() >= p.moved_fraction) if mask.any() else False
@@ -1471,8 +1472,7 @@ class GeometricTracker:
                         if not moved and not in_hand:
                             # resting where the static phase saw it, the object is not what moved since: that
                             # passes in front of it (paper-2 s2's soup can, carried before the sugar box)
-                            with np.errstate(invalid="ignore"):
-                                front |= (np.asarray(frame.distance, np.float32) >= self.heights.off_scene_m) & ~dilate_square(mask, p.colour_front_bleed_px)
+                            front |= (distance >= self.heights.off_scene_m) & ~dilate_square(mask, p.colour_front_bleed_px)
                         blocked = frame.arm | hand | front
                         if moved and in_hand:
                             blocked |= ~off_scene & ~dilate_square(mask, p.colour_front_bleed_px)
