@@ -42,9 +42,10 @@ object-to-world for the object; pixel (u, v) = (column, row).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -81,6 +82,9 @@ __all__ = [
     "icp_to_segment",
     "render_depth",
 ]
+
+#: Frames per selection when :meth:`VideoSource.kept` reads its frames (one selection decodes its chunks together).
+KEPT_BATCH = 64
 
 #: Huber threshold of the ICP point-to-plane residual, metres (about twice the depth noise at arm's length).
 HUBER_M = 0.005
@@ -146,6 +150,7 @@ class VideoSource:
         self.table_plane = None if plane is None else np.asarray(plane, np.float64)  # (4,) or None: no table found
         self._arrays = {"depth": store.input["depth"], "rgb": store.input["rgb"], "arm": store.root["arm"]["mask"], "candidate": store.root["candidates"]["mask"], "distance": store.root["moving"]["distance"]}
         self._cache: dict[str, tuple[int, np.ndarray]] = {}
+        self._kept: dict[str, dict[int, np.ndarray]] = {}
         self._store = store
         self._scene: DistanceGrid | None = None
         arm = store.root["arm"]
@@ -160,6 +165,9 @@ class VideoSource:
 
     def image(self, name: str, t: int) -> np.ndarray:
         """Frame ``t`` of the array ``name`` (``depth``, ``rgb``, ``arm``, ``candidate`` or ``distance``)."""
+        kept = self._kept.get(name, {}).get(t)
+        if kept is not None:
+            return kept
         c = t // self.chunk
         hit = self._cache.get(name)
         if hit is None or hit[0] != c:
@@ -169,6 +177,25 @@ class VideoSource:
 
     def frame(self, t: int) -> Frame:
         return StoredFrame(self, t)
+
+    @contextlib.contextmanager
+    def kept(self, frames: Iterable[int], names: tuple[str, ...] = ("depth", "arm")) -> Iterator[None]:
+        """Within the block, ``frames`` of the arrays ``names`` come from memory, read once on entry (each chunk
+        decoded once, in selections of :data:`KEPT_BATCH` frames). For passes that visit the same sparse frames
+        again and again: the resting-place passes sample a few frames of every chunk of their windows, and
+        each of their five or six visits decoded the whole chunks again (paper-1 s0's brick: 792 of its 974
+        depth chunk reads)."""
+        wanted = sorted(set(frames))
+        for name in names:
+            kept = self._kept.setdefault(name, {})
+            for i in range(0, len(wanted), KEPT_BATCH):
+                batch = wanted[i : i + KEPT_BATCH]
+                kept.update(zip(batch, self._arrays[name].get_orthogonal_selection((batch,))))
+        try:
+            yield
+        finally:
+            for name in names:
+                self._kept.pop(name, None)
 
 
 class MaskTracker(Protocol):
@@ -1386,12 +1413,14 @@ class GeometricTracker:
             ends = [poses[known[-1], :3, 3] if known.size else None, self._candidate_centre(video, range(seed.end, seed.start - 1, -1), colours)]
             lo = max(0, span[0] - guard - window)
             sampled_before = range(lo, max(lo, span[0] - guard), stride)
-            before, beside = self._place_before(video, starts, sampled_before, range(span[0] + guard, span[1] + 1, stride), radius + p.place_search_m)
-            if span[1] + guard < T:
-                sampled_after = range(span[1] + guard, min(T, span[1] + guard + window), stride)
-                after = self._returned(video, before, sampled_after)
-                if after is None:
-                    after = self._place_after(video, ends, sampled_after, sampled_before, radius + p.arrive_search_m, colours)
+            sampled_during = range(span[0] + guard, span[1] + 1, stride)
+            sampled_after = range(span[1] + guard, min(T, span[1] + guard + window), stride)
+            with video.kept([*sampled_before, *sampled_during, *sampled_after]):
+                before, beside = self._place_before(video, starts, sampled_before, sampled_during, radius + p.place_search_m)
+                if len(sampled_after):
+                    after = self._returned(video, before, sampled_after)
+                    if after is None:
+                        after = self._place_after(video, ends, sampled_after, sampled_before, radius + p.arrive_search_m, colours)
         masked = 0
         # outside the detected span, the object is in the hand from the last frame it is seen in its place before
         # until the first it is seen in its place after (each within held_margin_s): the last resting-place

@@ -3,6 +3,8 @@ lifted, put down elsewhere, then left behind by the camera)."""
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -17,6 +19,7 @@ from pickscan_tasks.tracking import (
     ObjectModel,
     Photometric,
     TrackSeed,
+    VideoSource,
     _responsible,
     camera_points,
     coloured_icp_to_segment,
@@ -31,7 +34,7 @@ from pickscan_tasks.tracking import (
     orthonormalised,
     render_depth,
 )
-
+from storage.store import ScanStore
 from tests.poses import turn_z
 
 K = np.array([[60.0, 0.0, 31.5], [0.0, 60.0, 23.5], [0.0, 0.0, 1.0]])
@@ -642,6 +645,10 @@ class _Scene:
         x, y, z = points.T
         to_face = np.linalg.norm(np.stack([np.maximum(np.abs(x) - SQUARE, 0), np.maximum(np.abs(y) - SQUARE, 0), z - OBJECT_Z]), axis=0)
         return np.minimum(np.abs(z - WALL_Z), to_face)
+
+    def kept(self, frames, names=("depth", "arm")):
+        """The frames are made when asked for: nothing to keep."""
+        return contextlib.nullcontext()
 
     def frame(self, t: int) -> Frame:
         obj = self.truth(t)
@@ -1264,3 +1271,33 @@ def test_a_small_resting_place_needs_more_of_its_pixels_on_it():
     tracker = _tracker(small_place_presence_fraction=0.35)
     tracker.heights = tracker.heights.capped(0.01)
     assert tracker._rest_mask(video, frame, place)[0] is not None  # 0.35 asked, 0.43 there
+
+
+def _frames_store(path, T: int = 40, chunk: int = 8) -> ScanStore:
+    """A store of ``T`` 4x6 frames in chunks of ``chunk`` holding the arrays a :class:`VideoSource` reads, each
+    frame's depth equal to its index (metres) and its arm mask set at pixel (0, t % 6)."""
+    store = ScanStore.create(path, num_frames=T, height=4, width=6, chunk_frames=chunk, has_confidence=False, has_masks=False, num_imu=None)
+    store.input["depth"][...] = np.broadcast_to(np.arange(T, dtype=np.float32)[:, None, None], (T, 4, 6))
+    store.input["K"][...] = np.array([[5.0, 0, 3], [0, 5.0, 2], [0, 0, 1]])
+    store.input.attrs.update(fps=30.0)
+    store.mark_complete("input")
+    store.begin_step("poses", params={}, input_fingerprint="").create_array("refined", data=np.tile(np.eye(4), (T, 1, 1)))
+    store.begin_step("initial_cloud", params={}, input_fingerprint="")
+    arm = np.zeros((T, 4, 6), bool)
+    arm[np.arange(T), 0, np.arange(T) % 6] = True
+    store.create_frame_array(store.begin_step("arm", params={}, input_fingerprint=""), "mask", "bool", (4, 6))[...] = arm
+    store.create_frame_array(store.begin_step("candidates", params={}, input_fingerprint=""), "mask", "bool", (4, 6))
+    store.create_frame_array(store.begin_step("moving", params={}, input_fingerprint=""), "distance", "float16", (4, 6))
+    return ScanStore.open(path, mode="r")
+
+
+def test_kept_frames_come_from_memory_within_the_block_and_from_the_store_outside_it(tmp_path):
+    video = VideoSource(_frames_store(tmp_path / "scan.zarr"))
+    with video.kept([3, 30, 3, 17]):
+        assert {t: float(video.image("depth", t)[0, 0]) for t in (3, 17, 30, 31)} == {3: 3.0, 17: 17.0, 30: 30.0, 31: 31.0}
+        assert np.flatnonzero(video.image("arm", 17)[0]).tolist() == [17 % 6]
+        assert sorted(video._kept["depth"]) == [3, 17, 30]  # once each, and only those
+        assert "rgb" not in video._kept  # depth and arm by default
+        video._arrays["depth"] = None  # the store is not read again for a kept frame (its chunk is not the cached one)
+        assert float(video.image("depth", 3)[0, 0]) == 3.0
+    assert video._kept == {}
