@@ -17,7 +17,11 @@ every surviving object's masks with the ground truth and prints the figures of i
   best frame, where the tracker defines it (the seed's centroid, the world's axes), so the errors are the
   drift of the tracked motion from there;
 * frames/s per object: the tracker's own timing, frames / wall seconds of its task (objects run in parallel on
-  the cores, and the machine may be shared) and frames / CPU seconds of its thread (one core's worth).
+  the cores, and the machine may be shared) and frames / CPU seconds of its thread (one core's worth);
+* the tracking stage's throughput: frames times objects tracked, over the wall seconds of the whole stage (its
+  fan-out, duplicate suppression and writes included; not for ``--retrack``, which runs no stage). On two
+  cores the stage runs two objects at a time, so this is the rate at which the machine tracks objects, where
+  a task's own rate counts every object as if it had the machine to itself.
 
     .venv/bin/python benchmarks/tracking.py /tmp/bench [--out /tmp/tracking-runs] [--only twice-s0 ...] [--set arm.backend=gt]
     .venv/bin/python benchmarks/tracking.py /tmp/bench --runs RESULTS/runs --method ours   # score an evaluation's runs
@@ -204,6 +208,12 @@ def evaluate(scan_dir: Path, run_dir: Path, retrack_with: PickScanConfig | None 
     }
 
 
+def stage_throughput(result: dict) -> float:
+    """Frames times objects tracked (suppressed ones included: each was tracked) per wall second of the tracking
+    stage, from an :func:`evaluate` result of a run that computed its tracking."""
+    return result["objects"] * result["frames"] / result["tracking_s"]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("dataset", type=Path)
@@ -244,7 +254,8 @@ def main() -> None:
                 continue
             f = s["fps"]
             print(f"{scan.name:<14} {s['id']:>3} {s['object']:<16} {s['iou_interaction']:>9.3f} {s['iou_visible']:>7.3f} {s['interaction_frames']:>5}/{s['visible_frames']:<5} {s['wrong_frames']:>5} {'' if f is None else f'{f:.0f}':>6} {s['cpu_fps']:>7.0f} {s['pose_known']:>10.2f} {s['pose_cm']:>5.1f} {s['pose_deg']:>6.1f} {s['pose_ok']:>8.2f}")
-        print(f"{scan.name:<14} objects {r['objects']}, survivors {len(r['survivors'])}, surviving duplicates {r['duplicates']}, unmatched {r['unmatched']}, handled objects missed {r['missed']}; frames/s per object median {statistics.median(r['fps_per_object']) if r['fps_per_object'] else float('nan'):.0f}" + (" (retracked alone: the suppressed tracks' take-over is missing)" if retrack_with is not None and r["suppressed"] else ""))
+        stage = "" if retrack_with is not None or not r["tracking_s"] else f", tracking stage {stage_throughput(r):.0f} object-frames/s"
+        print(f"{scan.name:<14} objects {r['objects']}, survivors {len(r['survivors'])}, surviving duplicates {r['duplicates']}, unmatched {r['unmatched']}, handled objects missed {r['missed']}; frames/s per object median {statistics.median(r['fps_per_object']) if r['fps_per_object'] else float('nan'):.0f}{stage}" + (" (retracked alone: the suppressed tracks' take-over is missing)" if retrack_with is not None and r["suppressed"] else ""))
     if not rows:
         return
     matched = [s for _, r in rows for s in r["survivors"] if s["object"] is not None]
@@ -258,6 +269,9 @@ def main() -> None:
     if fps:
         print(f"frames/s per object (wall, objects in parallel): median {statistics.median(fps):.0f}, min {min(fps):.0f} (target >= 100)")
         print(f"frames per CPU-second per object (one core): median {statistics.median(cpu):.0f}, min {min(cpu):.0f}")
+    stages = [stage_throughput(r) for _, r in rows if r["tracking_s"]]
+    if stages and retrack_with is None:
+        print(f"tracking stage, object-frames per wall second (objects x frames / stage seconds): median {statistics.median(stages):.0f}, min {min(stages):.0f}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "tracking-benchmark.json").write_text(json.dumps({n: r for n, r in rows}, indent=2, default=float))
 

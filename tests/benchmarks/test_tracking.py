@@ -38,3 +38,10 @@ def test_a_track_without_any_pose_has_none_known_and_no_error():
     got = bench.evaluate_poses(np.full((5, 4, 4), np.nan), gt, 0, best_frame=2)
     assert got["pose_known"] == 0.0 and got["pose_ok"] == 0.0
     assert np.isnan(got["pose_cm"]) and np.isnan(got["pose_deg"])
+
+
+def test_the_stage_throughput_counts_every_tracked_object_over_the_stage_wall_time():
+    bench = load_benchmark("tracking")
+    # paper-1 s0 at b59d897: three objects of 5317 frames in a stage of 145.465 s
+    assert bench.stage_throughput({"objects": 3, "frames": 5317, "tracking_s": 145.465}) == pytest.approx(3 * 5317 / 145.465)
+    assert bench.stage_throughput({"objects": 1, "frames": 100, "tracking_s": 2.0}) == 50.0
